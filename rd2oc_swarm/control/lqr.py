@@ -220,7 +220,7 @@ def _recursion_scalar(alpha: float, dt: float, horizon: int, w_f: float) -> tupl
     """
     h = dt
     g = 0.5 * h * h
-    qbar = h * alpha * 1.001
+    qbar = h * alpha
     p, q, r = w_f * alpha, 0.0, 0.0
     ks = []
     ps = [(p, q, r)]
