@@ -25,7 +25,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from .._arrays import as_float_array, check_last_axis
-from ..errors import LogUnavailableError, NotTangentError, PointNotOnManifoldError
+from ..errors import LogUnavailableError, NotTangentError, PointNotOnManifoldError, ShapeError
 
 #: Default tolerance of :meth:`Manifold.contains`, in length units: the
 #: distance off the manifold accepted as "on it".
@@ -33,6 +33,15 @@ POINT_ATOL = 1e-8
 
 #: Default tolerance for tangency, relative to ``max(1, |w|)``.
 TANGENT_ATOL = 1e-8
+
+
+def _check_broadcast(*named: tuple[str, np.ndarray]) -> None:
+    """Raise :class:`ShapeError` naming the arguments if their shapes do not broadcast."""
+    try:
+        np.broadcast_shapes(*(np.shape(a) for _, a in named))
+    except ValueError:
+        shapes = ", ".join(f"{n} {np.shape(a)}" for n, a in named)
+        raise ShapeError(f"{', '.join(n for n, _ in named)}: shapes do not broadcast together: {shapes}") from None
 
 
 class Manifold(ABC):
@@ -379,17 +388,20 @@ class Manifold(ABC):
         if check:
             x = self.check_point(x, "x")
             y = self.check_point(y, "y")
+            _check_broadcast(("x", x), ("y", y))
         return tuple(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)))  # type: ignore[return-value]
 
     def _points_and_vectors(self, x: object, v: object, name: str, check: bool) -> tuple[np.ndarray, np.ndarray]:
         if check:
             x = self.check_point(x, "x")
+            _check_broadcast(("x", x), (name, np.asarray(v)))
             v = self.check_tangent(x, v, name)
         return tuple(np.broadcast_arrays(np.asarray(x, float), np.asarray(v, float)))  # type: ignore[return-value]
 
     def _point_and_two_vectors(self, x: object, v: object, w: object, check: bool):
         if check:
             x = self.check_point(x, "x")
+            _check_broadcast(("x", x), ("v", np.asarray(v)), ("w", np.asarray(w)))
             v = self.check_tangent(x, v, "v")
             w = self.check_tangent(x, w, "w")
         return tuple(np.broadcast_arrays(np.asarray(x, float), np.asarray(v, float), np.asarray(w, float)))

@@ -135,3 +135,13 @@ def test_non_strict_log_marks_unsolvable_pairs_with_nan():
     assert np.isnan(d[0]) and d[1] == pytest.approx(np.pi / 2)
     with pytest.raises(LogUnavailableError):
         S.dist(x, ys)
+
+
+def test_shapes_that_do_not_broadcast_are_named():
+    from rd2oc_swarm.errors import ShapeError
+
+    S = Sphere()
+    x = S.random_uniform(2, np.random.default_rng(0))
+    y = S.random_uniform(3, np.random.default_rng(1))
+    with pytest.raises(ShapeError, match=r"x, y: shapes do not broadcast together: x \(2, 3\), y \(3, 3\)"):
+        S.log(x, y)

@@ -1,0 +1,679 @@
+"""Stage C: the consumption ledger one agent keeps, and the deltas it shares.
+
+Agent ``i`` keeps, for every agent ``q`` it knows of, ``L[q][j]``: the
+cumulative mass of sample ``j`` that ``q`` has consumed. Only ``q`` writes
+``L[q]`` and the entries only grow, so "newer wins" is an element-wise max and
+merging is commutative, associative and idempotent (a grow-only counter per
+agent and sample). The belief of agent ``i`` is
+``beta^i = max(beta0 - sum_q L[q], 0)``.
+
+Versions and stamps
+-------------------
+Agent ``q`` counts its own versions: each :meth:`Ledger.record` call that
+consumes something bumps it by one, and the entries it changed carry that
+version as their *stamp*. A delta for ``q`` holds every entry whose stamp is
+newer than some ``since``.
+
+Deltas can arrive out of order, or be built against a version the receiver
+does not have (the world relays a broadcast delta to whoever is in range, so
+an agent may hear a delta that was built for other neighbours). A ledger
+therefore keeps, for each ``q``, the *set* of ``q``'s versions it knows
+completely (a short list of integer ranges), not just the highest stamp. Its
+version of ``q`` (:meth:`Ledger.versions`) is the end of the range that starts
+at version 1: the ledger holds everything ``q`` did up to that version. A
+delta that skips versions is still merged at once (beliefs use it), but the
+version advances only when the gap is filled, so neighbours that build deltas
+from the reported versions resend what is missing. Without gaps the version
+equals the highest stamp held. The whole state -- (value, stamp) per entry,
+merged by lexicographic max, and the range sets, merged by union -- is a join
+semilattice, so any delivery order, duplicates and relays give the same state.
+
+An agent that restarts under the same id learns its own past entries from its
+neighbours like any other's, and continues its stamps above the highest one it
+has seen.
+
+Wire format
+-----------
+:meth:`LedgerDelta.to_wire` gives a dict of msgpack-able types::
+
+    {"n": n_samples,
+     "origin": sender id or None,
+     "held": {"id": <i8 array, "version": <i8 array},   # the sender's versions
+     "agents": [{"id": q, "version": v, "since": s, "complete": c,
+                 "idx":   {"dtype": "<i4", "shape": [k], "data": bytes},
+                 "val":   {"dtype": "<f8", "shape": [k], "data": bytes},
+                 "stamp": {"dtype": "<i8", "shape": [k], "data": bytes}},
+                ...]}
+
+Arrays travel as raw little-endian bytes (20 bytes per entry), never as
+lists. :meth:`LedgerDelta.from_wire` treats its input as untrusted and raises
+:class:`~rd2oc_swarm.errors.ProtocolError`, and nothing else, for anything
+that does not validate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+import numpy as np
+
+from .._arrays import as_float_array
+from ..errors import ProtocolError, ShapeError
+
+#: Largest agent id and version accepted (both fit int64 with room to spare).
+MAX_ID = 2**32 - 1
+MAX_VERSION = 2**53
+#: Most agents one delta may describe.
+MAX_WIRE_AGENTS = 65_536
+#: Most disjoint version ranges kept per agent; beyond it the newest ranges are
+#: forgotten (safe: the ledger under-reports and the entries are resent).
+MAX_RANGES = 64
+#: Largest number of samples a ledger accepts (indices travel as int32).
+MAX_SAMPLES = 2**31 - 1
+
+_WIRE_DTYPES = {
+    "idx": ("<i4", "<i8"),
+    "val": ("<f8",),
+    "stamp": ("<i4", "<i8"),
+}
+_TOP_KEYS = frozenset({"n", "origin", "held", "agents"})
+_AGENT_KEYS = frozenset({"id", "version", "since", "complete", "idx", "val", "stamp"})
+_ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
+#: Estimated msgpack overhead of one agent's header and of the envelope, bytes
+#: (an upper bound for ids and versions below 2**32).
+_AGENT_OVERHEAD = 160
+_ENVELOPE_OVERHEAD = 104
+
+
+# ------------------------------------------------------------------- deltas
+@dataclass(frozen=True)
+class AgentDelta:
+    """The entries of one agent ``q``'s ledger row carried by a delta.
+
+    Attributes
+    ----------
+    version : int
+        Highest stamp the sender holds for ``q`` (every stamp is <= it).
+    since : int
+        The delta holds every entry of the sender's row whose stamp is > since.
+    complete : int
+        The sender holds everything ``q`` did up to this version; so a
+        receiver that merges this delta knows versions ``(since, complete]``.
+    indices : ndarray of int64, shape=[k]
+        Sample indices, strictly increasing.
+    values : ndarray of float64, shape=[k]
+        ``L[q][indices]``: cumulative consumed mass, finite and >= 0.
+    stamps : ndarray of int64, shape=[k]
+        Version of ``q`` at which each entry last grew.
+    """
+
+    version: int
+    since: int
+    complete: int
+    indices: np.ndarray
+    values: np.ndarray
+    stamps: np.ndarray
+
+    @property
+    def n_entries(self) -> int:
+        """Number of entries ``k``."""
+        return int(self.indices.shape[0])
+
+
+@dataclass(frozen=True)
+class LedgerDelta:
+    """Ledger entries one agent shares: per agent ``q``, an :class:`AgentDelta`.
+
+    Attributes
+    ----------
+    n_samples : int
+        Number of target samples ``N`` of the ledgers it comes from and goes to.
+    agents : Mapping[int, AgentDelta]
+        Read-only mapping from agent id to that agent's entries.
+    origin : int or None
+        Id of the agent whose ledger built it.
+    held : Mapping[int, int]
+        The sender's :meth:`Ledger.versions` when it built the delta: what a
+        receiver passes back to :meth:`Ledger.delta_for` so that its next
+        delta carries only what the sender lacks.
+    """
+
+    n_samples: int
+    agents: Mapping[int, AgentDelta]
+    origin: int | None = None
+    held: Mapping[int, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.agents, MappingProxyType):
+            object.__setattr__(self, "agents", MappingProxyType(dict(self.agents)))
+        if not isinstance(self.held, MappingProxyType):
+            object.__setattr__(self, "held", MappingProxyType(dict(self.held)))
+
+    @property
+    def n_entries(self) -> int:
+        """Total number of entries over all agents."""
+        return sum(a.n_entries for a in self.agents.values())
+
+    @property
+    def nbytes(self) -> int:
+        """Estimated size of the msgpack-encoded :meth:`to_wire`, in bytes.
+
+        20 bytes per entry, 16 per ``held`` version, plus a fixed overhead per
+        agent; an upper bound for ids and versions below ``2**32``.
+        """
+        entries = sum(_AGENT_OVERHEAD + 20 * a.n_entries for a in self.agents.values())
+        return _ENVELOPE_OVERHEAD + 16 * len(self.held) + entries
+
+    def to_wire(self) -> dict:
+        """The delta as plain msgpack-able types (see the module docstring)."""
+        agents = []
+        for q in sorted(self.agents):
+            a = self.agents[q]
+            agents.append(
+                {
+                    "id": int(q),
+                    "version": int(a.version),
+                    "since": int(a.since),
+                    "complete": int(a.complete),
+                    "idx": _array_to_wire(a.indices, "<i4"),
+                    "val": _array_to_wire(a.values, "<f8"),
+                    "stamp": _array_to_wire(a.stamps, "<i8"),
+                }
+            )
+        held_ids = np.array(sorted(self.held), dtype=np.int64)
+        held_versions = np.array([self.held[q] for q in sorted(self.held)], dtype=np.int64)
+        return {
+            "n": int(self.n_samples),
+            "origin": None if self.origin is None else int(self.origin),
+            "held": {"id": _array_to_wire(held_ids, "<i8"), "version": _array_to_wire(held_versions, "<i8")},
+            "agents": agents,
+        }
+
+    @classmethod
+    def from_wire(cls, obj: object, n_samples: int) -> LedgerDelta:
+        """Decode and validate an untrusted :meth:`to_wire` object.
+
+        Parameters
+        ----------
+        obj : object
+            What msgpack decoded (``raw=False``).
+        n_samples : int
+            The receiver's number of samples; the message must match it.
+
+        Raises
+        ------
+        ProtocolError
+            For anything that does not validate: types, keys, dtypes outside
+            the whitelist, inconsistent shapes, indices out of range or not
+            strictly increasing, values not finite or negative, stamps not in
+            ``(since, version]``, ``complete > version``, duplicate agents,
+            too many agents.
+        """
+        try:
+            return cls._from_wire(obj, n_samples)
+        except ProtocolError:
+            raise
+        except Exception as exc:  # noqa: BLE001 -- untrusted input: one error type out
+            raise ProtocolError(f"ledger delta: malformed message ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def _from_wire(cls, obj: object, n_samples: int) -> LedgerDelta:
+        if not isinstance(obj, dict):
+            raise ProtocolError(f"ledger delta: expected a map, got {type(obj).__name__}")
+        if set(obj) != _TOP_KEYS:
+            raise ProtocolError(f"ledger delta: expected keys {sorted(_TOP_KEYS)}, got {sorted(map(repr, obj))}")
+        n = _wire_int(obj["n"], "n", 0, MAX_SAMPLES)
+        if n != n_samples:
+            raise ProtocolError(f"ledger delta: n: message is for {n} samples, this ledger has {n_samples}")
+        origin = None if obj["origin"] is None else _wire_int(obj["origin"], "ledger delta: origin", 0, MAX_ID)
+        held_in = obj["held"]
+        if not isinstance(held_in, dict) or set(held_in) != {"id", "version"}:
+            raise ProtocolError("ledger delta: held: expected a map with keys ['id', 'version']")
+        held_ids = _array_from_wire(held_in["id"], "ledger delta: held.id", ("<i8",), MAX_WIRE_AGENTS)
+        held_versions = _array_from_wire(held_in["version"], "ledger delta: held.version", ("<i8",), MAX_WIRE_AGENTS)
+        if held_ids.shape != held_versions.shape:
+            raise ProtocolError(f"ledger delta: held: {held_ids.shape[0]} ids but {held_versions.shape[0]} versions")
+        if np.any((held_ids < 0) | (held_ids > MAX_ID)) or np.any(np.diff(held_ids) <= 0):
+            raise ProtocolError(f"ledger delta: held.id: expected strictly increasing agent ids in [0, {MAX_ID}]")
+        if np.any((held_versions < 0) | (held_versions > MAX_VERSION)):
+            raise ProtocolError(f"ledger delta: held.version: expected versions in [0, {MAX_VERSION}]")
+        held = dict(zip(held_ids.tolist(), held_versions.tolist()))
+        agents_in = obj["agents"]
+        if not isinstance(agents_in, (list, tuple)):
+            raise ProtocolError(f"ledger delta: agents: expected a list, got {type(agents_in).__name__}")
+        if len(agents_in) > MAX_WIRE_AGENTS:
+            raise ProtocolError(f"ledger delta: agents: {len(agents_in)} agents, at most {MAX_WIRE_AGENTS} accepted")
+        agents: dict[int, AgentDelta] = {}
+        for pos, item in enumerate(agents_in):
+            where = f"ledger delta: agents[{pos}]"
+            if not isinstance(item, dict):
+                raise ProtocolError(f"{where}: expected a map, got {type(item).__name__}")
+            if set(item) != _AGENT_KEYS:
+                raise ProtocolError(f"{where}: expected keys {sorted(_AGENT_KEYS)}, got {sorted(map(repr, item))}")
+            q = _wire_int(item["id"], f"{where}.id", 0, MAX_ID)
+            if q in agents:
+                raise ProtocolError(f"{where}.id: agent {q} appears twice")
+            version = _wire_int(item["version"], f"{where}.version", 0, MAX_VERSION)
+            since = _wire_int(item["since"], f"{where}.since", 0, MAX_VERSION)
+            complete = _wire_int(item["complete"], f"{where}.complete", 0, MAX_VERSION)
+            idx = _array_from_wire(item["idx"], f"{where}.idx", _WIRE_DTYPES["idx"], n)
+            val = _array_from_wire(item["val"], f"{where}.val", _WIRE_DTYPES["val"], n)
+            st = _array_from_wire(item["stamp"], f"{where}.stamp", _WIRE_DTYPES["stamp"], n)
+            a = AgentDelta(
+                version,
+                since,
+                complete,
+                _frozen(idx.astype(np.int64)),
+                _frozen(val.astype(np.float64)),
+                _frozen(st.astype(np.int64)),
+            )
+            _validate_agent_delta(q, a, n, where)
+            agents[q] = a
+        return cls(n, agents, origin, held)
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.flags.writeable = False
+    return arr
+
+
+def _array_to_wire(arr: np.ndarray, dtype: str) -> dict:
+    return {"dtype": dtype, "shape": [int(arr.shape[0])], "data": np.ascontiguousarray(arr, dtype=dtype).tobytes()}
+
+
+def _wire_int(value: object, name: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ProtocolError(f"{name}: expected an integer, got {type(value).__name__}")
+    if not lo <= value <= hi:
+        raise ProtocolError(f"{name}: expected an integer in [{lo}, {hi}], got {value}")
+    return value
+
+
+def _array_from_wire(obj: object, name: str, dtypes: tuple[str, ...], max_len: int) -> np.ndarray:
+    if not isinstance(obj, dict) or set(obj) != _ARRAY_KEYS:
+        keys = sorted(map(repr, obj)) if isinstance(obj, dict) else type(obj).__name__
+        raise ProtocolError(f"{name}: expected a map with keys {sorted(_ARRAY_KEYS)}, got {keys}")
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if not isinstance(dtype, str) or dtype not in dtypes:
+        raise ProtocolError(f"{name}.dtype: expected one of {list(dtypes)}, got {dtype!r:.40}")
+    if not isinstance(shape, (list, tuple)) or len(shape) != 1:
+        raise ProtocolError(f"{name}.shape: expected a list of one length, got {shape!r:.40}")
+    k = _wire_int(shape[0], f"{name}.shape[0]", 0, max_len)
+    if not isinstance(data, (bytes, bytearray)):
+        raise ProtocolError(f"{name}.data: expected bytes, got {type(data).__name__}")
+    itemsize = np.dtype(dtype).itemsize
+    if len(data) != k * itemsize:
+        raise ProtocolError(f"{name}.data: {len(data)} bytes for shape [{k}] of {dtype} (expected {k * itemsize})")
+    return np.frombuffer(bytes(data), dtype=dtype)
+
+
+def _validate_agent_delta(q: int, a: AgentDelta, n_samples: int, where: str) -> None:
+    """Check one agent's entries; raise ProtocolError naming ``where``."""
+    for name in ("version", "since", "complete"):
+        value = getattr(a, name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= MAX_VERSION:
+            raise ProtocolError(f"{where}.{name}: expected an integer in [0, {MAX_VERSION}], got {value!r}")
+    if not isinstance(q, (int, np.integer)) or not 0 <= q <= MAX_ID:
+        raise ProtocolError(f"{where}: agent id must be an integer in [0, {MAX_ID}], got {q!r}")
+    if a.complete > a.version:
+        raise ProtocolError(f"{where}.complete: {a.complete} exceeds version {a.version}")
+    idx, val, st = a.indices, a.values, a.stamps
+    for name, arr, kind in (("indices", idx, "i"), ("values", val, "f"), ("stamps", st, "i")):
+        if not isinstance(arr, np.ndarray) or arr.ndim != 1 or arr.dtype.kind != kind:
+            raise ProtocolError(f"{where}.{name}: expected a 1-D array of kind {kind!r}")
+    if not idx.shape == val.shape == st.shape:
+        raise ProtocolError(f"{where}: indices, values and stamps differ in length ({idx.shape[0]}, {val.shape[0]}, {st.shape[0]})")
+    k = idx.shape[0]
+    if k > n_samples:
+        raise ProtocolError(f"{where}: {k} entries for {n_samples} samples")
+    if k == 0:
+        return
+    if idx[0] < 0 or idx[-1] >= n_samples or np.any(idx < 0) or np.any(idx >= n_samples):
+        bad = int(np.flatnonzero((idx < 0) | (idx >= n_samples))[0])
+        raise ProtocolError(f"{where}.indices[{bad}]: {int(idx[bad])} is not a sample index in [0, {n_samples})")
+    if k > 1 and np.any(np.diff(idx) <= 0):
+        bad = int(np.flatnonzero(np.diff(idx) <= 0)[0]) + 1
+        raise ProtocolError(f"{where}.indices[{bad}]: indices must be strictly increasing (no duplicates), got {int(idx[bad - 1])} then {int(idx[bad])}")
+    finite = np.isfinite(val)
+    if not np.all(finite):
+        raise ProtocolError(f"{where}.values[{int(np.flatnonzero(~finite)[0])}]: not finite")
+    if np.any(val < 0):
+        bad = int(np.flatnonzero(val < 0)[0])
+        raise ProtocolError(f"{where}.values[{bad}]: negative consumed mass {float(val[bad])!r}")
+    bad_st = (st <= a.since) | (st > a.version)
+    if np.any(bad_st):
+        bad = int(np.flatnonzero(bad_st)[0])
+        raise ProtocolError(f"{where}.stamps[{bad}]: {int(st[bad])} is not in (since, version] = ({a.since}, {a.version}]")
+
+
+# ----------------------------------------------------------- version ranges
+def _add_range(ranges: list[tuple[int, int]], lo: int, hi: int) -> None:
+    """Union the closed integer range ``[lo, hi]`` into sorted disjoint ``ranges``, in place."""
+    if hi < lo:
+        return
+    out: list[tuple[int, int]] = []
+    placed = False
+    for a, b in ranges:
+        if b + 1 < lo:
+            out.append((a, b))
+        elif hi + 1 < a:
+            if not placed:
+                out.append((lo, hi))
+                placed = True
+            out.append((a, b))
+        else:
+            lo, hi = min(lo, a), max(hi, b)
+    if not placed:
+        out.append((lo, hi))
+    del out[MAX_RANGES:]
+    ranges[:] = out
+
+
+def _prefix(ranges: list[tuple[int, int]]) -> int:
+    return ranges[0][1] if ranges and ranges[0][0] <= 1 else 0
+
+
+# ------------------------------------------------------------------- ledger
+class Ledger:
+    """The Stage C ledger of one agent.
+
+    Parameters
+    ----------
+    owner : int
+        Id of the agent that keeps this ledger, in ``[0, 2**32)``.
+    beta0 : array_like, shape=[N]
+        Initial sample weights, finite and >= 0.
+
+    Attributes
+    ----------
+    owner : int
+    n_samples : int
+    beta0 : ndarray, shape=[N]
+        Read-only view of the initial weights.
+    """
+
+    def __init__(self, owner: int, beta0: object) -> None:
+        if isinstance(owner, bool) or not isinstance(owner, (int, np.integer)) or not 0 <= owner <= MAX_ID:
+            raise ValueError(f"owner: expected an integer agent id in [0, {MAX_ID}], got {owner!r}")
+        b0 = as_float_array(beta0, "beta0")
+        if b0.ndim != 1:
+            raise ShapeError(f"beta0: expected shape (N,), got {b0.shape}")
+        if b0.shape[0] > MAX_SAMPLES:
+            raise ShapeError(f"beta0: at most {MAX_SAMPLES} samples, got {b0.shape[0]}")
+        if np.any(b0 < 0):
+            bad = int(np.flatnonzero(b0 < 0)[0])
+            raise ValueError(f"beta0: weights must be >= 0, got {float(b0[bad])!r} at index {bad}")
+        self.owner = int(owner)
+        self.n_samples = int(b0.shape[0])
+        self._beta0 = b0.copy()
+        self._beta0.flags.writeable = False
+        self._rows: dict[int, int] = {}  # agent id -> row; rows are kept in agent-id order
+        self._values = np.zeros((4, self.n_samples))
+        self._stamps = np.zeros((4, self.n_samples), dtype=np.int64)
+        self._max_stamp: dict[int, int] = {}
+        self._ranges: dict[int, list[tuple[int, int]]] = {}
+        self._total = np.zeros(self.n_samples)
+        self._belief = self._beta0.copy()
+        self._last_delta_for: dict[int, int] = {}
+        self._row(self.owner)
+
+    @property
+    def beta0(self) -> np.ndarray:
+        return self._beta0
+
+    # ---------------------------------------------------------------- rows
+    def _row(self, q: int) -> int:
+        row = self._rows.get(q)
+        if row is not None:
+            return row
+        n_rows = len(self._rows)
+        if n_rows == self._values.shape[0]:
+            values = np.zeros((2 * n_rows, self.n_samples))
+            stamps = np.zeros((2 * n_rows, self.n_samples), dtype=np.int64)
+            values[:n_rows] = self._values[:n_rows]
+            stamps[:n_rows] = self._stamps[:n_rows]
+            self._values, self._stamps = values, stamps
+        row = sum(1 for other in self._rows if other < q)
+        # Shift the rows of larger ids down by one (numpy copies overlapping slices safely).
+        self._values[row + 1 : n_rows + 1] = self._values[row:n_rows]
+        self._stamps[row + 1 : n_rows + 1] = self._stamps[row:n_rows]
+        self._values[row] = 0.0
+        self._stamps[row] = 0
+        for other in self._rows:
+            if other > q:
+                self._rows[other] += 1
+        self._rows[q] = row
+        self._max_stamp[q] = 0
+        self._ranges[q] = []
+        return row
+
+    def _refresh(self, cols: np.ndarray) -> None:
+        """Recompute total and belief on columns ``cols``, summing rows in agent-id order.
+
+        Ledgers holding the same entries thus hold bit-identical beliefs,
+        whatever order the entries arrived in.
+        """
+        total = self._values[: len(self._rows), cols].sum(axis=0)
+        self._total[cols] = total
+        self._belief[cols] = np.maximum(self._beta0[cols] - total, 0.0)
+
+    # ----------------------------------------------------------------- API
+    @property
+    def known_agents(self) -> tuple[int, ...]:
+        """Ids of every agent this ledger has a row for (the owner included), sorted."""
+        return tuple(sorted(self._rows))
+
+    def record(self, indices: object, amounts: object, check: bool = True) -> None:
+        """Record the owner's own consumption this step.
+
+        Bumps the owner's version by one if any entry grows, and stamps the
+        entries that grew with it. Repeated indices add up.
+
+        Parameters
+        ----------
+        indices : array_like of int, shape=[k]
+            Sample indices in ``[0, N)``.
+        amounts : array_like of float, shape=[k]
+            Mass consumed from each, finite and >= 0.
+        check : bool
+            Validate the arguments (pass False on hot paths with valid input).
+        """
+        idx = np.asarray(indices)
+        amt = np.asarray(amounts, dtype=np.float64) if not check else as_float_array(amounts, "amounts")
+        if check:
+            if idx.ndim != 1 or amt.ndim != 1 or idx.shape != amt.shape:
+                raise ShapeError(f"indices, amounts: expected two arrays of shape (k,), got {idx.shape} and {amt.shape}")
+            if idx.size and idx.dtype.kind not in "iu":
+                raise TypeError(f"indices: expected integers, got dtype {idx.dtype}")
+            if idx.size and (idx.min() < 0 or idx.max() >= self.n_samples):
+                raise ValueError(f"indices: expected sample indices in [0, {self.n_samples}), got range [{idx.min()}, {idx.max()}]")
+            if np.any(amt < 0):
+                raise ValueError(f"amounts: expected consumed mass >= 0, got {float(amt.min())!r}")
+        if idx.size == 0:
+            return
+        if idx.size > 1 and (idx[1:] <= idx[:-1]).any():
+            idx, inverse = np.unique(idx, return_inverse=True)
+            amt = np.bincount(inverse, weights=amt, minlength=idx.size)
+        row = self._rows[self.owner]
+        old = self._values[row, idx]
+        new = old + amt
+        grew = new > old
+        if not grew.all():
+            if not grew.any():
+                return
+            idx, new = idx[grew], new[grew]
+        version = self._max_stamp[self.owner] + 1
+        self._values[row, idx] = new
+        self._stamps[row, idx] = version
+        self._max_stamp[self.owner] = version
+        _add_range(self._ranges[self.owner], version, version)
+        self._refresh(idx)
+
+    def belief(self) -> np.ndarray:
+        """Remaining mass as this agent believes it: ``max(beta0 - sum_q L[q], 0)``.
+
+        Kept up to date by :meth:`record` and :meth:`merge`; this returns a copy.
+
+        Returns
+        -------
+        ndarray, shape=[N]
+        """
+        return self._belief.copy()
+
+    def consumed(self, agent: int) -> np.ndarray:
+        """``L[agent]``: cumulative mass per sample that ``agent`` consumed, as known here.
+
+        Returns
+        -------
+        ndarray, shape=[N]
+            Zeros for an agent this ledger has never heard of.
+        """
+        row = self._rows.get(agent)
+        return np.zeros(self.n_samples) if row is None else self._values[row].copy()
+
+    def stamps(self, agent: int) -> np.ndarray:
+        """Per-sample stamp of ``agent``'s entries (0 where it consumed nothing known).
+
+        Returns
+        -------
+        ndarray of int64, shape=[N]
+        """
+        row = self._rows.get(agent)
+        return np.zeros(self.n_samples, dtype=np.int64) if row is None else self._stamps[row].copy()
+
+    def versions(self) -> dict[int, int]:
+        """The version this ledger holds of each known agent.
+
+        Version ``v`` of ``q`` means: this ledger holds everything ``q``
+        consumed up to its ``v``-th recorded step. It is the highest stamp
+        held unless a delta arrived that skipped versions (see the module
+        docstring); it never over-reports.
+        """
+        return {q: _prefix(self._ranges[q]) for q in sorted(self._rows)}
+
+    def delta(self, since: Mapping[int, int] | None = None) -> LedgerDelta:
+        """Every entry whose stamp is newer than ``since.get(q, 0)``.
+
+        Parameters
+        ----------
+        since : Mapping[int, int] or None
+            Versions the receiver holds (e.g. its :meth:`versions`); None
+            means everything.
+
+        Returns
+        -------
+        LedgerDelta
+            Applying it to a receiver that held ``since`` makes the receiver
+            hold everything this ledger holds.
+        """
+        since = {} if since is None else since
+        agents: dict[int, AgentDelta] = {}
+        for q in sorted(self._rows):
+            row = self._rows[q]
+            s = int(since.get(q, 0))
+            if s < 0:
+                raise ValueError(f"since[{q}]: expected a version >= 0, got {s}")
+            if self._max_stamp[q] <= s:
+                continue
+            st_row = self._stamps[row]
+            idx = np.flatnonzero(st_row > s)
+            agents[q] = AgentDelta(
+                version=self._max_stamp[q],
+                since=s,
+                complete=_prefix(self._ranges[q]),
+                indices=_frozen(idx.astype(np.int64)),
+                values=_frozen(self._values[row, idx]),
+                stamps=_frozen(st_row[idx]),
+            )
+        return LedgerDelta(self.n_samples, agents, self.owner, self.versions())
+
+    def delta_for(self, neighbour_versions: Sequence[Mapping[int, int]]) -> LedgerDelta:
+        """The delta to broadcast to the agents in range.
+
+        With neighbours: the entries newer than, for each agent ``q``, the
+        minimum over the neighbours of the version of ``q`` they reported (0
+        where one has not heard of ``q``), so every listed neighbour that
+        merges it holds everything this ledger holds. Its size is at most the
+        number of entries that changed after that minimum version.
+
+        With no neighbours: the entries newer than this ledger's own versions
+        at its previous ``delta_for`` call (everything on the first call), so
+        an isolated agent still advertises its new consumption. Its size is
+        at most the number of entries that changed since that call, plus any
+        held above a version gap.
+
+        Every call remembers the versions held now, for the next
+        no-neighbour call.
+
+        Parameters
+        ----------
+        neighbour_versions : Sequence[Mapping[int, int]]
+            The :meth:`versions` each neighbour reported, e.g. the
+            :attr:`LedgerDelta.held` of the last delta heard from it.
+
+        Returns
+        -------
+        LedgerDelta
+        """
+        if len(neighbour_versions) == 0:
+            since = self._last_delta_for
+        else:
+            since = {q: min(int(nv.get(q, 0)) for nv in neighbour_versions) for q in self._rows}
+        out = self.delta(since)
+        self._last_delta_for = self.versions()
+        return out
+
+    def merge(self, delta: LedgerDelta, check: bool = True) -> int:
+        """Apply a delta: per-entry max (the newer stamp wins ties), version ranges unioned.
+
+        Parameters
+        ----------
+        delta : LedgerDelta
+        check : bool
+            Validate the delta's entries (pass False for deltas from
+            :meth:`LedgerDelta.from_wire` or :meth:`delta`).
+
+        Returns
+        -------
+        int
+            Number of entries whose value grew.
+
+        Raises
+        ------
+        ProtocolError
+            If ``check`` and the delta does not validate or is for another
+            number of samples.
+        """
+        if delta.n_samples != self.n_samples:
+            raise ProtocolError(f"delta: for {delta.n_samples} samples, this ledger has {self.n_samples}")
+        if check:
+            for q, a in delta.agents.items():
+                _validate_agent_delta(q, a, self.n_samples, f"delta.agents[{q}]")
+        grown = 0
+        changed: list[np.ndarray] = []
+        for q, a in delta.agents.items():
+            q = int(q)
+            row = self._row(q)
+            _add_range(self._ranges[q], int(a.since) + 1, int(a.complete))
+            if a.n_entries == 0:
+                continue
+            idx = a.indices
+            cur = self._values[row, idx]
+            cur_st = self._stamps[row, idx]
+            larger = a.values > cur
+            take = larger | ((a.values == cur) & (a.stamps > cur_st))
+            if not np.any(take):
+                continue
+            grown += int(np.count_nonzero(larger))
+            cols = idx[take]
+            self._values[row, cols] = a.values[take]
+            self._stamps[row, cols] = a.stamps[take]
+            self._max_stamp[q] = max(self._max_stamp[q], int(a.stamps[take].max()))
+            if np.any(larger):
+                changed.append(idx[larger])
+        if changed:
+            cols = changed[0] if len(changed) == 1 else np.unique(np.concatenate(changed))
+            self._refresh(cols.astype(np.intp, copy=False))
+        return grown

@@ -1,0 +1,566 @@
+"""Coverage metrics: progress of the team's belief and the 2-Wasserstein distance.
+
+What :func:`w2` computes
+------------------------
+The agents' time-averaged measure ``mu = sum_i w_i delta_{x_i}`` (every visited
+position with weight ``alpha``, or its own weight, normalized to mass 1)
+against the target ``nu = sum_j beta_j delta_{q_j}`` (normalized to mass 1):
+``W2(mu, nu) = sqrt(min_P sum_ij P_ij c(x_i, q_j))`` over couplings ``P``,
+solved exactly by the network simplex (POT's ``ot.emd2``).
+
+Ground cost ``c = d^2``, with ``d`` the geodesic distance where the manifold
+gives it (:meth:`Manifold.dist`, exact within its ``log_radius``). Elsewhere
+-- pairs where ``dist`` raises :class:`~rd2oc_swarm.errors.LogUnavailableError`,
+or whose chord is already ``>= log_radius`` -- ``d`` is the length of the
+shortest path in a graph: the nodes are the target samples plus, on a
+manifold with finite ``log_radius``, ``n_helpers`` area-uniform points (fixed
+seed), each joined to its ``k`` nearest neighbours (chord) by an edge of
+exact geodesic length; a point that is not a node joins through its ``k``
+nearest nodes. A path of geodesic pieces is never shorter than the geodesic,
+so the fallback is an upper bound of the true distance (on a sphere with a
+reduced ``log_radius``, 150 samples and the defaults, at most a few per cent
+above it; the tests check 6 %).
+
+Which pairs are solved exactly: if ``dist`` solves the pairs of longest chord
+(a probe), every pair with chord ``< log_radius`` is tried (a sphere: all of
+them succeed but near-antipodal ones). Otherwise (an ellipsoid, where long
+pairs fail and a failed solve is costly) the graph bound ``D >= d`` chooses:
+pairs with ``D < log_radius`` are within the radius and solved; pairs with
+``D < (1 + margin) log_radius`` are tried, where ``margin`` is
+``MARGIN_FACTOR`` times the largest relative excess ``D / d - 1`` seen on
+solved pairs longer than ``log_radius / 2`` (at least ``EXACT_MARGIN``);
+beyond that the bound is used. So the cost equals the geodesic one wherever
+``dist`` is exact, unless the graph overestimates a pair by more than that
+margin.
+
+Support of ``mu`` (``support=``):
+
+- ``"points"``: every visited position is a support point; ``M x N`` costs.
+- ``"bins"`` (default): each visited position's mass moves to the graph node
+  nearest to it in chord distance (a sample or a helper: Voronoi binning),
+  so the cost matrix has at most ``N + n_helpers`` rows whatever ``M`` is,
+  and those rows are cached in :class:`GroundCost` across calls. The value is
+  ``W2(mu_binned, nu)``; by the triangle inequality it is within
+  ``sqrt(sum_i w_i d(x_i, node_i)^2)`` of ``W2(mu, nu)``, which
+  :func:`w2_result` reports as ``quantization``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
+
+from .._arrays import as_float_array, check_shape
+from ..errors import ConvergenceError, LogUnavailableError, ManifoldError, ShapeError
+from ..manifolds.base import Manifold
+
+#: Default number of area-uniform helper nodes on manifolds with finite log_radius.
+N_HELPERS = 512
+#: Default neighbours per node in the fallback graph.
+K_NEIGHBOURS = 64
+#: Exact distances are tried for pairs the graph puts within (1 + EXACT_MARGIN) * log_radius.
+EXACT_MARGIN = 0.05
+#: The margin is at least this multiple of the largest relative excess of the graph seen.
+MARGIN_FACTOR = 1.5
+#: Longest-chord pairs probed before trying every pair directly.
+PROBE = 256
+#: A failing batch this small is retried pair by pair instead of bisected.
+SINGLES = 32
+#: Largest batch passed to one :meth:`Manifold.dist` call.
+MAX_CHUNK = 4096
+#: Seed of the helper nodes (the metric is deterministic).
+HELPER_SEED = 20240611
+
+
+# -------------------------------------------------------- coverage progress
+def coverage_progress(belief_or_beliefs: object, beta0: object) -> float:
+    """Fraction of the target mass the team has covered: ``1 - sum_j beta_j / sum_j beta0_j``.
+
+    For several agents' beliefs, ``beta_j`` is their element-wise minimum:
+    the team's combined knowledge (what remains by the agent that knows of
+    the most consumption of sample ``j``), as the authors' stopping test
+    ``1 - sum_j min_i beta^i_j`` does. With ``sum(beta0) = 1`` this is
+    ``1 - sum_j beta_j``.
+
+    Parameters
+    ----------
+    belief_or_beliefs : array_like, shape=[N] or [A, N], or a sequence of A arrays of shape [N]
+        Remaining mass per sample, ``0 <= beta <= beta0``.
+    beta0 : array_like, shape=[N]
+        Initial weights, >= 0 with a positive sum.
+
+    Returns
+    -------
+    float
+        In ``[0, 1]``.
+    """
+    b0 = as_float_array(beta0, "beta0")
+    if b0.ndim != 1:
+        raise ShapeError(f"beta0: expected shape (N,), got {b0.shape}")
+    if np.any(b0 < 0) or b0.sum() <= 0:
+        raise ValueError("beta0: expected weights >= 0 with a positive sum")
+    if isinstance(belief_or_beliefs, (list, tuple)) and len(belief_or_beliefs) == 0:
+        raise ValueError("belief_or_beliefs: expected at least one belief, got an empty sequence")
+    beliefs = as_float_array(belief_or_beliefs, "belief_or_beliefs")
+    if beliefs.ndim == 1:
+        beliefs = beliefs[None]
+    if beliefs.ndim != 2 or beliefs.shape[1] != b0.shape[0]:
+        raise ShapeError(f"belief_or_beliefs: expected shape ({b0.shape[0]},) or (A, {b0.shape[0]}), got {beliefs.shape}")
+    if np.any(beliefs < 0):
+        raise ValueError(f"belief_or_beliefs: remaining mass must be >= 0, got {float(beliefs.min())!r}")
+    excess = beliefs - b0
+    if np.any(excess > 1e-12):
+        raise ValueError(f"belief_or_beliefs: remaining mass exceeds beta0 by {float(excess.max())!r}")
+    merged = beliefs.min(axis=0)
+    return float(1.0 - merged.sum() / b0.sum())
+
+
+# ------------------------------------------------------------- ground cost
+class GroundCost:
+    """Geodesic distances from points to a fixed set of target samples, with a graph fallback.
+
+    Build one per (manifold, samples) and pass it to :func:`w2` to reuse the
+    graph and the cached rows across calls (the module docstring says what
+    is computed). It holds up to two ``V x N`` float64 tables (``V`` nodes),
+    filled row by row as nodes are used.
+
+    Parameters
+    ----------
+    manifold : Manifold
+    samples : array_like, shape=[N, n]
+        Target samples, on the manifold.
+    k : int
+        Neighbours per node in the fallback graph (doubled until the graph
+        is connected).
+    n_helpers : int
+        Area-uniform helper nodes, used only where ``log_radius`` is finite.
+
+    Attributes
+    ----------
+    samples : ndarray, shape=[N, n]
+    nodes : ndarray, shape=[V, n]
+        The samples (first ``N`` rows), then the helpers.
+    n_fallback : int
+        Distances so far that came from the graph instead of ``dist``.
+    margin : float
+        Exact distances are tried for pairs the graph puts below
+        ``(1 + margin) * log_radius``: ``EXACT_MARGIN``, raised to ``MARGIN_FACTOR`` times the
+        largest relative excess of the graph seen on pairs longer than
+        ``log_radius / 2``.
+    """
+
+    def __init__(self, manifold: Manifold, samples: object, *, k: int = K_NEIGHBOURS, n_helpers: int = N_HELPERS) -> None:
+        self.manifold = manifold
+        s = manifold.check_point(samples, "samples")
+        if s.ndim != 2 or s.shape[0] == 0:
+            raise ShapeError(f"samples: expected shape (N, {manifold.ambient_dim}) with N >= 1, got {s.shape}")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"k: expected a positive integer, got {k!r}")
+        if isinstance(n_helpers, bool) or not isinstance(n_helpers, (int, np.integer)) or n_helpers < 0:
+            raise ValueError(f"n_helpers: expected a non-negative integer, got {n_helpers!r}")
+        self.samples = s.copy()
+        self.samples.flags.writeable = False
+        self.k = int(k)
+        radius = float(manifold.log_radius)
+        self._radius = radius
+        if math.isfinite(radius) and n_helpers > 0:
+            helpers = manifold.random_uniform(int(n_helpers), np.random.default_rng(HELPER_SEED))
+            self.nodes = np.concatenate([self.samples, helpers])
+        else:
+            self.nodes = self.samples
+        self.nodes.flags.writeable = False
+        self.n_samples = int(s.shape[0])
+        self.n_fallback = 0
+        self.margin = EXACT_MARGIN
+        self._probe_failed = False
+        self._tree = cKDTree(self.nodes)
+        self._graph = None
+        v = self.nodes.shape[0]
+        # Lazily filled (V, N) tables: graph distances, and final distances, node -> sample.
+        self._graph_rows = np.empty((v, self.n_samples))
+        self._have_graph = np.zeros(v, dtype=bool)
+        self._rows = np.empty((v, self.n_samples))
+        self._have_rows = np.zeros(v, dtype=bool)
+
+    # ------------------------------------------------------- exact pieces
+    def exact_pairs(self, x: np.ndarray, y: np.ndarray, key: np.ndarray | None = None) -> np.ndarray:
+        """Geodesic distance of paired points, NaN where the manifold gives none.
+
+        Batches go to :meth:`Manifold.dist`; a batch that raises
+        :class:`~rd2oc_swarm.errors.LogUnavailableError` is split until the
+        failing pairs are isolated. Pairs are tried in increasing ``key``
+        (default: the chord), so that failures gather in the last batches.
+
+        Parameters
+        ----------
+        x, y : ndarray, shape=[P, n]
+            Valid points.
+        key : ndarray, shape=[P], optional
+            Estimates of the distance (an upper bound orders best).
+
+        Returns
+        -------
+        ndarray, shape=[P]
+        """
+        out = np.full(x.shape[0], np.nan)
+        chord = np.linalg.norm(x - y, axis=1)
+        todo = np.flatnonzero(chord < self._radius) if math.isfinite(self._radius) else np.arange(x.shape[0])
+        order_by = chord if key is None else key
+        todo = todo[np.argsort(order_by[todo], kind="stable")]
+        size, start = MAX_CHUNK, 0
+        while start < todo.size:
+            part = todo[start : start + size]
+            clean = self._solve(x, y, part, out)
+            start += part.size
+            size = min(MAX_CHUNK, 2 * size) if clean else max(16, size // 4)
+        return out
+
+    def _solve(self, x: np.ndarray, y: np.ndarray, part: np.ndarray, out: np.ndarray) -> bool:
+        """Fill ``out[part]``, bisecting batches that raise; True if nothing raised."""
+        stack, clean = [part], True
+        while stack:
+            p = stack.pop()
+            try:
+                out[p] = self.manifold.dist(x[p], y[p], check=False)
+            except LogUnavailableError:
+                clean = False
+                if p.size > SINGLES:
+                    h = p.size // 2
+                    stack.extend((p[:h], p[h:]))
+                elif p.size > 1:
+                    stack.extend(p[i : i + 1] for i in range(p.size))
+        return clean
+
+    # -------------------------------------------------------------- graph
+    def _build_graph(self):
+        """kNN graph of the nodes (chord neighbours, exact geodesic edge lengths), symmetric CSR."""
+        v = self.nodes.shape[0]
+        k = min(self.k, v - 1)
+        while True:
+            if k < 1:
+                return csr_matrix((v, v))
+            _, nn = self._tree.query(self.nodes, k=k + 1)
+            a = np.repeat(np.arange(v), k + 1)
+            b = nn.ravel()
+            keep = a != b
+            lo, hi = np.minimum(a, b)[keep], np.maximum(a, b)[keep]
+            pairs = np.unique(np.stack([lo, hi], axis=1), axis=0)
+            d = self.exact_pairs(self.nodes[pairs[:, 0]], self.nodes[pairs[:, 1]])
+            good = np.isfinite(d)
+            # csgraph drops explicit zeros; a tiny positive length keeps duplicate points joined.
+            w = np.maximum(d[good], 1e-300)
+            i, j = pairs[good, 0], pairs[good, 1]
+            graph = csr_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(v, v))
+            n_comp, _ = connected_components(graph, directed=False)
+            if n_comp == 1 or k >= v - 1:
+                return graph
+            k = min(2 * k, v - 1)
+
+    def _graph_from_nodes(self, sources: np.ndarray) -> np.ndarray:
+        """Shortest-path lengths from nodes to every sample (cached), shape=[len(sources), N]."""
+        need = np.unique(sources[~self._have_graph[sources]])
+        if need.size:
+            if self._graph is None:
+                self._graph = self._build_graph()
+            self._graph_rows[need] = dijkstra(self._graph, directed=True, indices=need)[:, : self.n_samples]
+            self._have_graph[need] = True
+        return self._graph_rows[sources]
+
+    def _graph_from_points(self, x: np.ndarray) -> np.ndarray:
+        """``min_s d(x, s) + D_graph(s, q_j)`` over the ``k`` nearest nodes ``s`` of each point, shape=[M, N]."""
+        k = min(self.k, self.nodes.shape[0])
+        _, nn = self._tree.query(x, k=k)
+        nn = np.asarray(nn, dtype=np.intp).reshape(x.shape[0], k)
+        d = self.exact_pairs(np.repeat(x, k, axis=0), self.nodes[nn.ravel()]).reshape(x.shape[0], k)
+        d[np.isnan(d)] = np.inf
+        out = np.empty((x.shape[0], self.n_samples))
+        block = max(1, 2**21 // (k * self.n_samples))
+        for start in range(0, x.shape[0], block):
+            sl = slice(start, start + block)
+            rows = self._graph_from_nodes(nn[sl].ravel()).reshape(-1, k, self.n_samples)
+            out[sl] = np.min(d[sl, :, None] + rows, axis=1)
+        return out
+
+    def _graph_bound(self, x: np.ndarray, node_ids: np.ndarray | None) -> np.ndarray:
+        return self._graph_from_nodes(node_ids) if node_ids is not None else self._graph_from_points(x)
+
+    # ------------------------------------------------------------ matrices
+    def _matrix(self, x: np.ndarray, node_ids: np.ndarray | None) -> np.ndarray:
+        """Distances from points ``x`` (nodes ``node_ids`` when given) to every sample, shape=[M, N]."""
+        r = self._radius
+        chord = cdist(x, self.samples)
+        out = np.full(chord.shape, np.nan)
+        bound = None
+        if not math.isfinite(r):
+            ii, jj = np.indices(chord.shape).reshape(2, -1)
+            out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj])
+        elif self._optimistic(x, chord):
+            ii, jj = np.nonzero(chord < r)
+            out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj])
+        else:
+            bound = self._graph_bound(x, node_ids)
+            # d <= bound: pairs the graph puts within log_radius are within it.
+            ii, jj = np.nonzero((chord < r) & (bound < r))
+            d = self.exact_pairs(x[ii], self.samples[jj], bound[ii, jj])
+            out[ii, jj] = d
+            long = np.isfinite(d) & (d >= 0.5 * r)
+            if long.any():
+                excess = float(np.max(bound[ii[long], jj[long]] / d[long])) - 1.0
+                self.margin = max(self.margin, MARGIN_FACTOR * excess)
+            # The rest of the pairs that may be within log_radius: the graph's excess is at most ~margin.
+            ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self.margin) * r))
+            out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj], bound[ii, jj])
+        bad = np.isnan(out)
+        if bad.any():
+            rows = np.flatnonzero(bad.any(axis=1))
+            via = bound[rows] if bound is not None else self._graph_bound(x[rows], None if node_ids is None else node_ids[rows])
+            out[rows] = np.where(bad[rows], via, out[rows])
+            self.n_fallback += int(bad.sum())
+        if not np.all(np.isfinite(out)):
+            raise ManifoldError(
+                f"no path between some points and samples on {self.manifold!r}: the fallback graph is "
+                f"disconnected (raise k={self.k} or the number of helpers)"
+            )
+        return out
+
+    def _optimistic(self, x: np.ndarray, chord: np.ndarray) -> bool:
+        """Whether ``dist`` solves the longest-chord candidate pairs (then it likely solves all).
+
+        True on a sphere, where only near-antipodal pairs fail: every pair is
+        then tried directly and the graph is built only if some fail. False
+        where long pairs fail (an ellipsoid beyond ``log_radius``): pairs are
+        then tried in the order and within the bound the graph gives, so the
+        costly failing solves stay few.
+        """
+        if self._probe_failed:
+            return False
+        cand = np.flatnonzero(chord.ravel() < self._radius)
+        if cand.size == 0:
+            return False
+        probe = cand[np.argsort(chord.ravel()[cand])[-PROBE:]]
+        i, j = np.unravel_index(probe, chord.shape)
+        try:
+            self.manifold.dist(x[i], self.samples[j], check=False)
+        except LogUnavailableError:
+            self._probe_failed = True
+            return False
+        return True
+
+    def node_distances(self, node_ids: object) -> np.ndarray:
+        """Distances from graph nodes to every sample (cached per node).
+
+        Parameters
+        ----------
+        node_ids : array_like of int, shape=[R]
+            Indices into :attr:`nodes`.
+
+        Returns
+        -------
+        ndarray, shape=[R, N]
+        """
+        ids = np.asarray(node_ids, dtype=np.intp).reshape(-1)
+        need = np.unique(ids[~self._have_rows[ids]])
+        if need.size:
+            self._rows[need] = self._matrix(self.nodes[need], need)
+            self._have_rows[need] = True
+        return self._rows[ids]
+
+    def point_distances(self, points: object) -> np.ndarray:
+        """Distances from arbitrary points on the manifold to every sample (not cached).
+
+        Parameters
+        ----------
+        points : array_like, shape=[M, n]
+
+        Returns
+        -------
+        ndarray, shape=[M, N]
+        """
+        x = self.manifold.check_point(points, "points")
+        if x.ndim != 2:
+            raise ShapeError(f"points: expected shape (M, {self.manifold.ambient_dim}), got {x.shape}")
+        return self._matrix(x, None)
+
+    def nearest_node(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The node nearest (chord) to each point, and the distance to it.
+
+        The distance is geodesic where the manifold gives it, else the
+        graph's upper bound (through a sample).
+
+        Parameters
+        ----------
+        points : ndarray, shape=[M, n]
+            Valid points.
+
+        Returns
+        -------
+        nodes : ndarray of int, shape=[M]
+        dist : ndarray, shape=[M]
+        """
+        _, idx = self._tree.query(points, k=1)
+        idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+        d = self.exact_pairs(points, self.nodes[idx])
+        bad = np.flatnonzero(np.isnan(d))
+        if bad.size:
+            # x -> sample j -> node: both legs bounded through the graph.
+            via = self._graph_from_points(points[bad])
+            back = self._graph_from_nodes(idx[bad])
+            d[bad] = np.min(via + back, axis=1)
+            self.n_fallback += int(bad.size)
+        return idx, d
+
+
+# ---------------------------------------------------------------------- W2
+@dataclass(frozen=True)
+class W2Result:
+    """A 2-Wasserstein distance and how it was computed.
+
+    Attributes
+    ----------
+    value : float
+        ``W2(mu_support, nu)`` (see the module docstring).
+    support : str
+        ``"bins"`` or ``"points"``.
+    n_support : int
+        Support points of the agents' measure in the transport problem.
+    quantization : float
+        Bound on ``|value - W2(mu, nu)|`` from binning (0 for ``"points"``).
+    n_fallback : int
+        Cost entries that came from the fallback graph in this call.
+    """
+
+    value: float
+    support: str
+    n_support: int
+    quantization: float
+    n_fallback: int
+
+
+def _measure_weights(weights: object, m: int, name: str) -> np.ndarray:
+    arr = as_float_array(weights, name)
+    if arr.ndim == 0:
+        if arr <= 0:
+            raise ValueError(f"{name}: expected a positive mass per point, got {float(arr)!r}")
+        return np.full(m, 1.0 / m)
+    check_shape(arr, (m,), name)
+    if np.any(arr < 0) or arr.sum() <= 0:
+        raise ValueError(f"{name}: expected weights >= 0 with a positive sum")
+    return arr / arr.sum()
+
+
+def _emd2(a: np.ndarray, b: np.ndarray, cost: np.ndarray) -> float:
+    try:
+        import ot
+    except ImportError as exc:  # pragma: no cover - POT is a dependency
+        raise ImportError("w2 needs the POT package (pip install POT) for exact optimal transport") from exc
+    keep_a, keep_b = a > 0, b > 0
+    a, b, cost = a[keep_a], b[keep_b], cost[np.ix_(keep_a, keep_b)]
+    a = a / a.sum()
+    b = b / b.sum()
+    value, log = ot.emd2(a, b, np.ascontiguousarray(cost), numItermax=max(10**6, 50 * a.size * b.size), log=True)
+    if log.get("warning"):
+        raise ConvergenceError(f"w2: exact transport did not finish: {log['warning']}")
+    return math.sqrt(max(float(value), 0.0))
+
+
+def w2_result(
+    manifold: Manifold,
+    visited: object,
+    visited_weights: object,
+    samples: object,
+    sample_weights: object,
+    *,
+    support: str = "bins",
+    ground: GroundCost | None = None,
+) -> W2Result:
+    """2-Wasserstein distance between the agents' time-averaged measure and the target.
+
+    Parameters
+    ----------
+    manifold : Manifold
+    visited : array_like, shape=[M, n]
+        Visited positions (all agents, all steps), on the manifold.
+    visited_weights : float or array_like, shape=[M]
+        Mass per visit: one positive scalar (``alpha``: equal weights) or
+        one weight per position; normalized to total mass 1.
+    samples : array_like, shape=[N, n]
+        Target samples.
+    sample_weights : array_like, shape=[N]
+        Target weights, normalized to total mass 1.
+    support : {"bins", "points"}
+        See the module docstring.
+    ground : GroundCost, optional
+        Reused graph and cached distances; built when not given. Must be
+        for the same manifold and samples.
+
+    Returns
+    -------
+    W2Result
+    """
+    if support not in ("bins", "points"):
+        raise ValueError(f"support: expected 'bins' or 'points', got {support!r}")
+    x = manifold.check_point(visited, "visited")
+    if x.ndim != 2 or x.shape[0] == 0:
+        raise ShapeError(f"visited: expected shape (M, {manifold.ambient_dim}) with M >= 1, got {x.shape}")
+    if ground is None:
+        ground = GroundCost(manifold, samples)
+    else:
+        s = as_float_array(samples, "samples")
+        if ground.manifold is not manifold or s.shape != ground.samples.shape or not np.array_equal(s, ground.samples):
+            raise ValueError("ground: was built for another manifold or other samples")
+    a = _measure_weights(visited_weights, x.shape[0], "visited_weights")
+    b = _measure_weights(sample_weights, ground.n_samples, "sample_weights")
+    before = ground.n_fallback
+    if support == "points":
+        cost = ground.point_distances(x) ** 2
+        value = _emd2(a, b, cost)
+        return W2Result(value, support, x.shape[0], 0.0, ground.n_fallback - before)
+    node, d = ground.nearest_node(x)
+    mass = np.bincount(node, weights=a, minlength=ground.nodes.shape[0])
+    occupied = np.flatnonzero(mass > 0)
+    cost = ground.node_distances(occupied) ** 2
+    value = _emd2(mass[occupied], b, cost)
+    quantization = math.sqrt(float(np.sum(a * d**2)))
+    return W2Result(value, support, int(occupied.size), quantization, ground.n_fallback - before)
+
+
+def w2(
+    manifold: Manifold,
+    visited: object,
+    visited_weights: object,
+    samples: object,
+    sample_weights: object,
+    *,
+    support: str = "bins",
+    ground: GroundCost | None = None,
+) -> float:
+    """:func:`w2_result`'s value: the 2-Wasserstein distance to the target."""
+    return w2_result(manifold, visited, visited_weights, samples, sample_weights, support=support, ground=ground).value
+
+
+def w2_static(
+    manifold: Manifold,
+    starts: object,
+    samples: object,
+    weights: object,
+    *,
+    ground: GroundCost | None = None,
+) -> float:
+    """W2 of agents that never leave their start: equal mass at each start.
+
+    The trivial baseline: ``w2(manifold, starts, 1.0, samples, weights,
+    support="points")``.
+
+    Parameters
+    ----------
+    starts : array_like, shape=[n_agents, n]
+    samples : array_like, shape=[N, n]
+    weights : array_like, shape=[N]
+    """
+    return w2(manifold, starts, 1.0, samples, weights, support="points", ground=ground)
