@@ -6,7 +6,8 @@ all of them.
 
 from .barycenter import riemannian_barycenter
 from .base import Manifold
+from .ellipsoid import Ellipsoid
 from .euclidean import Euclidean
 from .sphere import Sphere
 
-__all__ = ["Manifold", "Euclidean", "Sphere", "riemannian_barycenter"]
+__all__ = ["Manifold", "Euclidean", "Sphere", "Ellipsoid", "riemannian_barycenter"]

@@ -205,6 +205,8 @@ def ode_geodesic(
     ws = np.zeros((0, 3)) if ws is None else np.asarray(ws, float).reshape(-1, 3)
     nw = ws.shape[0]
     s0 = np.concatenate([x, v, ws.ravel(), [0.0], [0.0, 1.0] if jacobi else []])
+    if t_eval is not None and t_eval[-1] != 1.0:
+        raise ValueError("t_eval must end at 1.0")
     if not np.any(v):
         return {"y": x.copy(), "velocity": v.copy(), "ws": ws.copy(), "length": 0.0, "m": np.zeros(0), "m_end": 0.0}
     sol = solve_ivp(
@@ -215,13 +217,10 @@ def ode_geodesic(
         rtol=rtol,
         atol=atol,
         t_eval=t_eval,
-        dense_output=False,
     )
     if not sol.success:
         raise RuntimeError(f"reference ODE failed: {sol.message}")
-    end = sol.y[:, -1] if t_eval is None or t_eval[-1] == 1.0 else None
-    if end is None:
-        raise ValueError("t_eval must end at 1.0")
+    end = sol.y[:, -1]
     j = 6 + 3 * nw
     out = {"y": end[0:3], "velocity": end[3:6], "ws": end[6:j].reshape(nw, 3), "length": float(end[j])}
     if jacobi:
@@ -422,11 +421,10 @@ def ellipse_arc_point(p: float, q: float, s: float) -> tuple[float, float]:
     """
 
     def arc(t: float) -> float:
-        return quad(lambda u: math.hypot(p * math.sin(u), q * math.cos(u)), 0.0, t, epsabs=1e-15, epsrel=1e-14, limit=200)[0]
+        return quad(lambda u: math.hypot(p * math.sin(u), q * math.cos(u)), 0.0, t, epsabs=1e-14, epsrel=1e-13, limit=200)[0]
 
-    perimeter = arc(2 * math.pi)
-    turns, rest = divmod(s, perimeter)
-    t = brentq(lambda t: arc(t) - rest, 0.0, 2 * math.pi, xtol=1e-15, rtol=4e-16)
+    rest = math.fmod(s, arc(2 * math.pi))
+    t = brentq(lambda t: arc(t) - rest, 0.0, 2 * math.pi, xtol=1e-15)
     return p * math.cos(t), q * math.sin(t)
 
 
@@ -458,7 +456,7 @@ def closest_point(axes: Sequence[float], p: np.ndarray) -> np.ndarray:
     while g(lo_t) < 0:
         step /= 10
         lo_t = lo + step
-    t = brentq(g, lo_t, hi, xtol=1e-16, rtol=4e-16, maxiter=500)
+    t = brentq(g, lo_t, hi, xtol=1e-18, maxiter=500)
     return ax2 * p / (ax2 + t)
 
 
