@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 
 def _bench(args: argparse.Namespace, rest: list[str]) -> int:
@@ -16,16 +17,168 @@ def _bench(args: argparse.Namespace, rest: list[str]) -> int:
         from .bench import geometry
 
         return geometry.main(rest)
-    raise AssertionError(args.what)
+    from .bench import step
+
+    return step.main(rest)
+
+
+def _experiment(args: argparse.Namespace, rest: list[str]) -> int:
+    from . import experiments
+
+    return experiments.main(([args.name] if args.name else []) + rest)
+
+
+def _router(args: argparse.Namespace, rest: list[str]) -> int:
+    from . import router
+
+    return router.run(args)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def _fail(command: str, exc: Exception) -> int:
+    print(f"rd2oc-swarm {command}: error: {exc}", file=sys.stderr)
+    return 2
+
+
+def _scenario_from(args: argparse.Namespace):
+    from .scenario import DEFAULT_SCENARIO, load_scenario, named_scenario
+
+    if args.config is not None:
+        scenario = load_scenario(args.config)
+    else:
+        scenario = named_scenario(args.scenario or DEFAULT_SCENARIO)
+    return scenario.with_overrides(
+        agents=args.agents, samples=getattr(args, "samples", None), steps=args.steps, seed=args.seed
+    )
+
+
+def _default_out(prefix: str, name: str) -> str:
+    import time
+
+    return str(Path("runs") / f"{prefix}-{name}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+class _Progress:
+    """A one-line progress bar on stderr, drawn only on a terminal."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled and sys.stderr.isatty()
+        self.last = -1
+
+    def __call__(self, k: int, total: int) -> None:
+        if not self.enabled:
+            return
+        pct = int(100 * k / total)
+        if pct != self.last:
+            self.last = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r[{bar:<25}] {pct:3d}% tick {k}/{total}")
+            if k == total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _simulate(args: argparse.Namespace, rest: list[str]) -> int:
+    from .errors import Rd2ocError
+    from .records import check_out_dir, write_run
+    from .sim import run, run_arrays, run_metrics
+
+    try:
+        scenario = _scenario_from(args)
+        out = check_out_dir(args.out or _default_out("simulate", scenario.name))
+        result = run(scenario, progress=_Progress(not args.quiet))
+        metrics = run_metrics(result)
+        write_run(out, metrics, run_arrays(result), figure=not args.no_plot)
+    except (Rd2ocError, ValueError) as exc:
+        return _fail("simulate", exc)
+    print(f"run written to {out}")
+    print(
+        f"coverage_progress {metrics['coverage_progress']:.4f}  w2 {metrics['w2']:.4f}  "
+        f"w2_static {metrics['w2_static']:.4f}  wall {metrics['wall_seconds']:.2f} s"
+    )
+    return 0
+
+
+def _plot(args: argparse.Namespace, rest: list[str]) -> int:
+    from .errors import Rd2ocError
+    from .plot import plot_trajectories
+    from .records import FIGURE
+    from .runlog import load_any
+
+    try:
+        metrics, arrays = load_any(args.run_dir)
+        path = plot_trajectories(arrays, metrics, Path(args.run_dir) / FIGURE)
+    except (Rd2ocError, ValueError, KeyError) as exc:
+        return _fail("plot", exc)
+    print(f"figure written to {path}")
+    return 0
+
+
+def _add_scenario_args(p: argparse.ArgumentParser, samples: bool = True) -> None:
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--scenario", metavar="NAME", help="a named scenario (default: paper)")
+    group.add_argument("--config", metavar="FILE", help="a TOML scenario file (see docs/scenarios.md)")
+    p.add_argument("--agents", type=_positive_int, metavar="N", help="team size")
+    if samples:
+        p.add_argument("--samples", type=_positive_int, metavar="N", help="target samples")
+    p.add_argument("--steps", type=_positive_int, metavar="N", help="ticks to run")
+    p.add_argument("--seed", type=_seed, metavar="S", help="random seed")
+    p.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rd2oc-swarm", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="rd2oc-swarm",
+        description="Riemannian Density-Driven Optimal Control: simulate a swarm in process, or run it "
+        "as separate processes over Zenoh.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    bench = sub.add_parser("bench", help="run a benchmark and print its figures", add_help=False)
-    bench.add_argument("what", choices=["geometry"], help="which benchmark")
+    sim = sub.add_parser("simulate", help="run the whole method in one process and record it")
+    _add_scenario_args(sim)
+    sim.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(handler=_simulate)
+
+    plot = sub.add_parser("plot", help="redraw a run folder's figure from its files")
+    plot.add_argument("run_dir", metavar="DIR")
+    plot.set_defaults(handler=_plot)
+
+    bench = sub.add_parser("bench", help="run a benchmark and print its figures (bench WHAT --help)", add_help=False)
+    bench.add_argument("what", choices=["geometry", "step"], help="which benchmark")
     bench.set_defaults(handler=_bench, passthrough=True)
+
+    exp = sub.add_parser(
+        "experiment", help="regenerate one of the paper's results (experiment NAME --help)", add_help=False
+    )
+    exp.add_argument("name", nargs="?", metavar="NAME", help="bias, descent, objective, timing, trajectories or ablation")
+    exp.set_defaults(handler=_experiment, passthrough=True)
+
+    from . import router, swarm_cli
+
+    rt = sub.add_parser("router", help="run a zenoh router for swarms (a Python session in router mode)")
+    router.add_arguments(rt)
+    rt.set_defaults(handler=_router)
+    swarm_cli.add_swarm_commands(sub)
     return parser
 
 

@@ -245,12 +245,13 @@ def run_metrics(result: SimResult) -> dict:
     ``alpha`` and normalized to mass 1, with the target; ``w2_static`` does
     the same for agents that never leave their starts.
     """
-    from .coverage.metrics import w2, w2_static
+    from .coverage.metrics import w2_pair
 
     sc = result.scenario
     manifold = sc.build_manifold()
     visited = result.positions[1:].reshape(-1, manifold.ambient_dim)
     weights = np.broadcast_to(result.alphas, result.positions[1:].shape[:2]).reshape(-1)
+    w2, w2_static = w2_pair(manifold, visited, weights, result.positions[0], result.samples, result.beta0)
     return {
         "scenario": sc.name,
         "description": sc.description,
@@ -268,8 +269,8 @@ def run_metrics(result: SimResult) -> dict:
         "alpha_convention": sc.alpha_convention,
         "alphas": result.alphas.tolist(),
         "coverage_progress": float(result.coverage[-1]),
-        "w2": float(w2(manifold, visited, weights, result.samples, result.beta0)),
-        "w2_static": float(w2_static(manifold, result.positions[0], result.samples, result.beta0)),
+        "w2": float(w2),
+        "w2_static": float(w2_static),
         "mean_delta_entries": float(np.mean(result.delta_entries)) if result.delta_entries.size else 0.0,
         "wall_seconds": result.wall_seconds,
         "config": sc.source,

@@ -41,25 +41,45 @@ Both stages need the ranking's first few samples, not all ``N`` geodesic
 distances. The chord ``|q - x|`` is a lower bound of the geodesic distance
 on every manifold here, so ``lb_j = chord_j^2 / beta_j^2`` (Stage B:
 ``chord_j^2``) bounds each score from below. It is computed for all samples
-at once as ``|q|^2 - 2 q.x + |x|^2`` (``|q|^2`` precomputed) and lowered by
-``LB_RTOL`` (relative) and ``CHORD_ATOL (|q|^2 + |x|^2)`` (the rounding of that
-formula), so that it stays below the score computed from the manifold for
-any manifold whose distance is accurate to better than ``LB_RTOL / 2``.
-Candidates are visited in increasing ``lb`` (the ``FIRST_BLOCK`` smallest by
-``np.argpartition``; a full sort only if those run out); each batch costs one
-``manifold.log`` call (``dist = |Log|``, and Stage A needs the Logs anyway); a
-visited candidate is final once its score is below the ``lb`` of every
-unvisited one. The result is the exact ranking's selection, ties broken by
-sample index.
+at once as ``|q|^2 - 2 q.x + |x|^2`` (one matrix-vector product, ``|q|^2``
+precomputed) and lowered by ``LB_RTOL`` (relative) and ``CHORD_ATOL (|q|^2 +
+|x|^2)`` (the rounding of that formula), so that it stays below the score
+computed from the manifold for any manifold whose distance is accurate to
+better than ``LB_RTOL / 2``. Candidates are *listed* in increasing key (a
+lower bound of their score: the ``FIRST_BLOCK`` smallest by
+``np.argpartition``, ``EXPAND_FACTOR`` times more, or all, each time the
+list runs out), with a bound ``rest`` on the score of every candidate not
+listed. They are visited in list order; each batch costs one
+``manifold.log(..., strict=False)`` call (``dist = |Log|``, and Stage A needs
+the Logs anyway); a visited candidate is final once its score is below the
+key of every unvisited listed one and below ``rest``. The result is the
+exact ranking's selection, ties broken by sample index. Weights only
+decrease, which the reuse below relies on.
 
-:class:`AgentController` also keeps, for the samples it visited recently,
-bounds ``lbd <= dist(anchor, q) <= ubd`` carried from one base point to the
-next by the triangle inequality (one extra Log, of the agent's own step,
-per move). They raise ``lb`` where the Log surely exists
-(``ubd < log_radius``: the manifold contract's promise), which keeps the number of exact distances small when
-many samples sit at almost the same distance (a ring of remaining mass
-around a consumed disc). Results at the same base point are reused. The
-selection is the same with or without these bounds; only its cost changes.
+What :class:`AgentController` reuses (the cost changes, never the selection):
+
+- At one base point: the lower bounds, and the exact distances and Logs
+  found there (Stage B at ``x_{k+1}`` and the next Stage A, both at
+  ``x_{k+1}``, share them). Stage B's first Log call also takes the
+  candidates Stage A will most likely need there (by ``lb / beta^2``), so
+  that Stage A usually needs no Log call of its own.
+- Stage B's list at a point: Stage A at the same point keys the same
+  candidates by ``lb / beta^2`` with the weights it sees; every other score
+  is at least ``rest / beta_cap^2`` (``beta_cap`` the largest initial
+  weight). Stage B at the next point lists them again (their ``lb`` there),
+  with ``rest`` carried by the triangle inequality: ``|q - x'| >= |q - x| -
+  |x' - x|``. So most steps compute ``lb`` for a few candidates, not all
+  ``N``.
+- Only while the searches are hard (a call needs more than
+  :attr:`_DistanceCache.HARD` exact distances, until
+  :attr:`_DistanceCache.CALM` calls in a row did not): for the samples
+  visited recently, bounds ``lbd <= dist(anchor, q) <= ubd`` carried from
+  one base point to the next by the triangle inequality (one extra Log, of
+  the agent's own step, per move). They raise ``lb`` where the Log surely
+  exists (``ubd < log_radius``: the manifold contract's promise), which
+  keeps the number of exact distances small when many samples sit at
+  almost the same distance (a ring of remaining mass around a consumed
+  disc).
 
 Samples beyond the exact Log (the ellipsoid)
 --------------------------------------------
@@ -84,9 +104,9 @@ plane): the direction in which the chord leaves the tangent plane, with its
 distance (the chord) as length; ``0`` where ``q - x`` is normal to the
 surface. Its flag in :attr:`StageAResult.far` is set.
 
-On the ellipsoid a batch's Logs come from the compiled kernel in one call
-with a status per pair, so one far sample does not fail the batch; on other
-manifolds a batch that raises is redone pair by pair.
+A batch's Logs come from one ``manifold.log(x, q, check=False,
+strict=False)`` call, whose NaN rows are the pairs without a Log (the
+manifold contract), so one far sample does not fail the batch.
 
 Mass per step: the ``alpha`` conventions
 ----------------------------------------
@@ -103,6 +123,8 @@ run records the convention it used.
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
 import numbers
 import statistics
@@ -116,11 +138,9 @@ from typing import Any
 import numpy as np
 
 from .._arrays import as_float_array, check_shape
-from ..coverage.ledger import AgentDelta, Ledger, LedgerDelta
-from ..errors import ConfigError, LogUnavailableError, ProtocolError
-from ..manifolds import _kernel
+from ..coverage.ledger import Ledger, LedgerDelta
+from ..errors import ConfigError, ProtocolError
 from ..manifolds.base import Manifold
-from ..manifolds.ellipsoid import Ellipsoid
 from .lqr import LQRSolution, cached_solution
 
 __all__ = [
@@ -147,8 +167,10 @@ MASS_RTOL = 1e-12
 LB_RTOL = 1e-6
 #: Absolute slack, times ``|q|^2 + |x|^2``, for the rounding of ``|q|^2 - 2 q.x + |x|^2``.
 CHORD_ATOL = 1e-14
-#: Candidates partitioned out of all ``N`` by ``np.argpartition`` before a full sort is needed.
-FIRST_BLOCK = 128
+#: Candidates listed first (by ``np.argpartition`` of all ``N``), in increasing key.
+FIRST_BLOCK = 16
+#: Each time the listed candidates run out, this many times more are listed (or all of them).
+EXPAND_FACTOR = 8
 #: The cached bound ``dist >= lbd`` is used only where ``dist <= ubd < (1 - SURE_RTOL) log_radius``.
 SURE_RTOL = 1e-6
 #: A batch also takes the candidates whose lb is within ``GAP_FACTOR * K * chord^2`` (relative) of
@@ -156,11 +178,19 @@ SURE_RTOL = 1e-6
 GAP_FACTOR = 1.0 / 12.0
 #: Extra candidates evaluated beyond those the mass budget needs, per batch.
 MARGIN = 2
+#: Stage B's first Log call also takes Stage A's likely candidates, and this many more.
+PREDICT_MARGIN = 2
+#: Stage B lists again the candidates it listed at the previous point if they are at most this many.
+REUSE_MAX = 64
+
+#: Smallest weight^2 a score divides by (a weight whose square underflows scores as if infinitely far).
+_TINY = 5e-324
 
 _EMPTY_I = np.zeros(0, dtype=np.int64)
 _EMPTY_F = np.zeros(0)
 _EMPTY_B = np.zeros(0, dtype=bool)
-for _a in (_EMPTY_I, _EMPTY_F, _EMPTY_B):
+_FALSE_1 = np.zeros(1, dtype=bool)
+for _a in (_EMPTY_I, _EMPTY_F, _EMPTY_B, _FALSE_1):
     _a.flags.writeable = False
 del _a
 
@@ -188,45 +218,12 @@ def _check_samples(manifold: Manifold, samples: object, beta: object) -> tuple[n
     return np.ascontiguousarray(q), b
 
 
-def _sq(samples: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,ij->i", samples, samples)
-
-
 def _check_one_point(manifold: Manifold, x: object, name: str) -> np.ndarray:
     arr = manifold.check_point(x, name)
     return check_shape(arr, (manifold.ambient_dim,), name)
 
 
 # ============================================================== exact batches
-def _log_batch(manifold: Manifold, x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``Log_x(q_i)`` for a batch and which of them exist: shapes (k, n), (k,); rows not ok are 0.
-
-    One call for the whole batch: on the ellipsoid through its kernel's
-    per-pair status; elsewhere the batch, then pair by pair only if it raised.
-    """
-    if isinstance(manifold, Ellipsoid):
-        xs = np.ascontiguousarray(np.broadcast_to(x, q.shape))
-        v, status, bad = _kernel.log(manifold._params, xs, np.ascontiguousarray(q))
-        if not bad:
-            return v, np.ones(q.shape[0], dtype=bool)
-        ok = status == _kernel.LOG_OK
-        v[~ok] = 0.0
-        return v, ok
-    try:
-        return manifold.log(x, q, check=False), np.ones(q.shape[0], dtype=bool)
-    except LogUnavailableError:
-        pass
-    eta = np.zeros_like(q)
-    ok = np.zeros(q.shape[0], dtype=bool)
-    for i in range(q.shape[0]):
-        try:
-            eta[i] = manifold.log(x, q[i], check=False)
-            ok[i] = True
-        except LogUnavailableError:
-            pass
-    return eta, ok
-
-
 def _far_tangent(manifold: Manifold, x: np.ndarray, q: np.ndarray) -> np.ndarray:
     """The far fallback: ``|q - x| P_x(q - x) / |P_x(q - x)|`` (0 where ``q - x`` is normal), shape (k, n)."""
     chord_vec = q - x
@@ -238,318 +235,508 @@ def _far_tangent(manifold: Manifold, x: np.ndarray, q: np.ndarray) -> np.ndarray
     return w * scale[:, None]
 
 
-def _lower_bound_base(sq_norms: np.ndarray) -> np.ndarray:
-    """``|q|^2 (1 - LB_RTOL - CHORD_ATOL)``: the per-sample part of the chord lower bound, shape (N,)."""
-    return sq_norms * (1.0 - LB_RTOL - CHORD_ATOL)
+_LB_X = -2.0 * (1.0 - LB_RTOL)
+_LB_XX = 1.0 - LB_RTOL - CHORD_ATOL
 
 
-def _chord_lower_bound(samples: np.ndarray, lb_base: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``|q - x|^2 (1 - LB_RTOL) - CHORD_ATOL (|q|^2 + |x|^2)`` for every sample, shape (N,).
+class _ChordBounds:
+    """The chord lower bound ``lb(x, q) = |q - x|^2 (1 - LB_RTOL) - CHORD_ATOL (|q|^2 + |x|^2)``.
 
-    Below the squared chord even with the rounding of ``|q|^2 - 2 q.x + |x|^2``.
+    Below the squared chord even with the rounding of ``|q|^2 - 2 q.x +
+    |x|^2``, which it computes as one product of ``[q, |q|^2 (1 - LB_RTOL -
+    CHORD_ATOL), 1]`` per sample (precomputed) with a vector made from ``x``.
     """
-    lb = samples @ x
-    lb *= -2.0 * (1.0 - LB_RTOL)
-    lb += lb_base
-    lb += float(x @ x) * (1.0 - LB_RTOL - CHORD_ATOL)
-    return lb
+
+    def __init__(self, samples: np.ndarray) -> None:
+        n = samples.shape[1]
+        rows = np.empty((samples.shape[0], n + 2))
+        rows[:, :n] = samples
+        rows[:, n] = np.einsum("ij,ij->i", samples, samples) * _LB_XX
+        rows[:, n + 1] = 1.0
+        self.rows = rows  # shape (N, n + 2)
+        self.cols = np.ascontiguousarray(rows.T)  # shape (n + 2, N)
+
+    @staticmethod
+    def _vector(x: np.ndarray) -> np.ndarray:
+        xl = x.tolist()
+        xa = [_LB_X * t for t in xl]
+        xa.append(1.0)
+        xa.append(sum([t * t for t in xl]) * _LB_XX)
+        return np.array(xa)
+
+    def all(self, x: np.ndarray) -> np.ndarray:
+        """``lb(x, q_j)`` for every sample, shape (N,)."""
+        return self._vector(x) @ self.cols
+
+    def some(self, x: np.ndarray, idx: list[int]) -> np.ndarray:
+        """``lb(x, q_j)`` for the samples ``idx``, shape (k,)."""
+        return self.rows[idx] @ self._vector(x)
+
+
+#: Exact results at one base point, per sample: a tuple ``(d2, far, etas, row)``: ``d2`` the
+#: squared distance (the far rule's squared chord where ``far``), ``etas[row]`` the Log (``etas``
+#: the whole batch's Logs, shape (k, n), NaN rows where far). Tuples: many are made per step.
+_Exact = tuple
+_D2, _FAR, _ETAS, _ROW = 0, 1, 2, 3
+
+
+class _Rows:
+    """Copies of one base point ``x`` stacked as rows, shape (k, n): the base of a batch of Logs.
+
+    The rows live in ``buffer`` (reused from one base point to the next) and
+    are filled on demand.
+    """
+
+    __slots__ = ("x", "_buf", "_filled")
+
+    def __init__(self, x: np.ndarray, buffer: np.ndarray | None = None) -> None:
+        self.x = x
+        self._buf = np.empty((8, x.shape[0])) if buffer is None else buffer
+        self._filled = 0
+
+    @property
+    def buffer(self) -> np.ndarray:
+        return self._buf
+
+    def get(self, k: int) -> np.ndarray:
+        """``k`` rows of ``x`` (C-contiguous, shape (k, n)), without broadcasting."""
+        if k > self._filled:
+            if k > self._buf.shape[0]:
+                self._buf = np.empty((max(k, 2 * self._buf.shape[0]), self.x.shape[0]))
+                self._filled = 0
+            self._buf[self._filled : k] = self.x
+            self._filled = k
+        return self._buf[:k]
+
+
+class _Listing:
+    """Candidates listed by a Stage B search, in increasing ``lb``, at base point ``x``.
+
+    Every candidate (weight > 0) not in ``idx`` has ``dist(x, q)^2 >= rest``
+    (``rest = inf`` and ``full`` when all are listed); if ``chord``, even
+    ``|q - x|^2 >= rest`` (no carried bound raised the ``lb``), which
+    :meth:`rest_at` needs.
+    """
+
+    __slots__ = ("x", "idx", "lbs", "rest", "full", "chord", "_at", "_rest_at")
+
+    def __init__(self, x: np.ndarray, idx: list[int], lbs: list[float], rest: float, full: bool, chord: bool) -> None:
+        self.x = x
+        self.idx = idx
+        self.lbs = lbs
+        self.rest = rest
+        self.full = full
+        self.chord = chord
+        self._at: list[float] | None = None
+        self._rest_at = 0.0
+
+    def rest_at(self, x: np.ndarray) -> float:
+        """A ``rest`` valid at ``x``: ``|q - x| >= |q - self.x| - |x - self.x|`` (0 when that says nothing)."""
+        if self.full:
+            return math.inf
+        if not self.chord:
+            return 0.0
+        xl = x.tolist()
+        if self._at != xl:
+            move = math.sqrt(sum([(a - b) * (a - b) for a, b in zip(xl, self.x.tolist())]))
+            r = math.sqrt(max(self.rest, 0.0)) * (1.0 - 1e-12) - move * (1.0 + 1e-12)
+            self._at, self._rest_at = xl, r * r * (1.0 - LB_RTOL) if r > 0.0 else 0.0
+        return self._rest_at
 
 
 class _DistanceCache:
     """What one agent learnt of its distances, kept between calls (see the module docstring).
 
-    Entries are the samples visited recently (at most ``CAPACITY``). At the
-    anchor (the base point of the last call) an entry may hold the exact
-    squared distance, Log and far flag found there; every entry holds
-    ``lbd <= dist(anchor, q) <= ubd``, carried from anchor to anchor by the
-    triangle inequality. ``lb`` is the last lower-bound array computed at the
-    anchor, reused by the next call at the same point.
+    At the anchor (the base point of the last call): ``here``, the exact
+    results found there by sample index; ``lb``, the lower-bound array (made
+    on first use); ``listing``, Stage B's candidates there. All serve every
+    later call at the same point; ``previous`` (the listing at the previous
+    anchor) serves Stage B at the next one.
+
+    The bound entries (at most ``CAPACITY``, kept only while ``tracking``)
+    hold, for samples whose distance was found at an earlier anchor, ``lbd <=
+    dist(anchor, q) <= ubd``, carried from anchor to anchor by the triangle
+    inequality; only entries that can raise a bound are kept (``lbd > 0``
+    and ``ubd`` surely inside the Log radius).
     """
 
     CAPACITY = 1024
+    #: A call that needs more exact distances than this turns the bound entries on ...
+    HARD = 16
+    #: ... and this many calls in a row that need no more turn them off again.
+    CALM = 64
 
-    def __init__(self, n_samples: int, n_dim: int) -> None:
+    def __init__(self, n_samples: int, beta_cap: float) -> None:
         cap = self.CAPACITY
+        self.tracking = False
+        self._calm = 0
         self.anchor: np.ndarray | None = None
+        self._anchor_key: list[float] | None = None
         self.lb: np.ndarray | None = None
+        self.here: dict[int, _Exact] = {}
+        self.rows: _Rows | None = None
+        self.listing: _Listing | None = None
+        self.previous: _Listing | None = None
+        #: An upper bound of every weight, ever (weights only decrease).
+        self.beta_cap = beta_cap
         self.slot_of = np.full(n_samples, -1, dtype=np.int64)
         self.m = 0
         self.idx = np.zeros(cap, dtype=np.int64)
         self.lbd = np.zeros(cap)
         self.ubd = np.zeros(cap)
-        self.known = np.zeros(cap, dtype=bool)
-        self.far = np.zeros(cap, dtype=bool)
-        self.d2 = np.zeros(cap)
-        self.eta = np.zeros((cap, n_dim))
 
-    def move_to(self, manifold: Manifold, x: np.ndarray) -> bool:
-        """Make ``x`` the anchor; True if it already was."""
-        if self.anchor is not None and np.array_equal(self.anchor, x):
-            return True
-        m = self.m
-        if m:
-            step, ok = _log_batch(manifold, self.anchor, x[None, :])
-            if ok[0]:
-                delta = float(np.sqrt(step[0] @ step[0])) * (1.0 + LB_RTOL) + CHORD_ATOL
-                self.lbd[:m] -= delta
-                self.ubd[:m] += delta
-                self.known[:m] = False
-            else:
-                self._keep(_EMPTY_I)
-        self.anchor = x.copy()
-        self.lb = None
-        return False
-
-    def _keep(self, keep: np.ndarray) -> None:
-        """Keep only the entries ``keep`` (positions, increasing)."""
-        self.slot_of[self.idx[: self.m]] = -1
-        k = keep.shape[0]
-        for arr in (self.idx, self.lbd, self.ubd, self.known, self.far, self.d2, self.eta):
-            arr[:k] = arr[keep]
-        self.slot_of[self.idx[:k]] = np.arange(k)
-        self.m = k
-
-    def tighten(self, lb: np.ndarray, radius: float) -> None:
-        """Raise ``lb`` (squared-distance bounds at the anchor) with the cached distance bounds."""
-        m = self.m
-        if not m:
+    def move(self, manifold: Manifold, x: np.ndarray) -> None:
+        """Make ``x`` the anchor (nothing to do if it is)."""
+        key = x.tolist()
+        if key == self._anchor_key:
             return
-        lbd = self.lbd[:m]
-        # dist >= lbd bounds the score only where the Log surely exists (else the score is the chord's).
-        use = (self.ubd[:m] < radius * (1.0 - SURE_RTOL)) & (lbd > 0.0)
-        i = self.idx[:m][use]
-        b = lbd[use]
-        lb[i] = np.maximum(lb[i], b * b * (1.0 - LB_RTOL))
+        if self.tracking and self.anchor is not None:
+            sure = float(manifold.log_radius) * (1.0 - SURE_RTOL)
+            self._store_here(sure)
+            if self.m:
+                self._carry(manifold, x, sure)
+        self.anchor = x.copy()
+        self._anchor_key = key
+        self.here = {}
+        self.rows = _Rows(self.anchor, None if self.rows is None else self.rows.buffer)
+        if self.listing is not None:
+            self.previous = self.listing
+        self.listing = None
+        self.lb = None
 
-    def lookup(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(hit, slots)`` for sample indices ``idx``: which have results at the anchor."""
+    def full_lb(self, bounds: _ChordBounds) -> np.ndarray:
+        """``lb`` at the anchor for every sample: the chord bound raised by the bound entries."""
+        if self.lb is None:
+            lb = bounds.all(self.anchor)
+            m = self.m
+            if m:
+                i = self.idx[:m]
+                b = self.lbd[:m]
+                lb[i] = np.maximum(lb[i], b * b * (1.0 - LB_RTOL))
+            self.lb = lb
+        return self.lb
+
+    def note(self, n_exact: int) -> None:
+        """Count a call's exact distances: the bound entries are kept only while the search is hard."""
+        if n_exact > self.HARD:
+            self.tracking = True
+            self._calm = 0
+        elif self.tracking:
+            self._calm += 1
+            if self._calm > self.CALM:
+                self.tracking = False
+                self._keep(_EMPTY_I)
+
+    def _store_here(self, sure: float) -> None:
+        """Turn the exact distances found at the anchor into bound entries."""
+        near = [(j, e[_D2]) for j, e in self.here.items() if not e[_FAR]]
+        if not near:
+            return
+        idx = np.array([j for j, _ in near], dtype=np.int64)
+        d = np.sqrt(np.array([d2 for _, d2 in near]))
+        lbd = d * (1.0 - LB_RTOL)
+        ubd = d * (1.0 + LB_RTOL)
+        good = (lbd > 0.0) & (ubd < sure)
+        if not good.all():
+            idx, lbd, ubd = idx[good], lbd[good], ubd[good]
         slots = self.slot_of[idx]
-        hit = self.known[slots] & (slots >= 0)
-        return hit, slots
-
-    def store(self, idx: np.ndarray, slots: np.ndarray, d2: np.ndarray, far: np.ndarray, eta: np.ndarray) -> None:
-        """Record results at the anchor for samples ``idx`` (``slots`` from :meth:`lookup`)."""
         new = slots < 0
         k = int(np.count_nonzero(new))
-        if k and self.m + k > self.CAPACITY:
-            keep = np.flatnonzero(self.lbd[: self.m] > 0.0)
-            self._keep(keep if keep.shape[0] + k <= self.CAPACITY else _EMPTY_I)
-            slots = self.slot_of[idx]
-            new = slots < 0
-            k = int(np.count_nonzero(new))
-        if k and k > self.CAPACITY - self.m:  # a batch larger than the cache: keep what had slots
-            old = ~new
-            idx, slots, d2, far, eta = idx[old], slots[old], d2[old], far[old], eta[old]
-        elif k:
+        if k > self.CAPACITY - self.m:
+            self._keep(_EMPTY_I)
+            if idx.shape[0] > self.CAPACITY:
+                idx, lbd, ubd = idx[: self.CAPACITY], lbd[: self.CAPACITY], ubd[: self.CAPACITY]
+            slots = np.full(idx.shape[0], -1, dtype=np.int64)
+            new = np.ones(idx.shape[0], dtype=bool)
+            k = idx.shape[0]
+        if k:
             m = self.m
-            slots = slots.copy()
             slots[new] = np.arange(m, m + k)
             self.idx[m : m + k] = idx[new]
             self.slot_of[idx[new]] = slots[new]
             self.m = m + k
-        self.known[slots] = True
-        self.far[slots] = far
-        self.d2[slots] = d2
-        self.eta[slots] = eta
-        d = np.sqrt(d2)
-        self.lbd[slots] = d * (1.0 - LB_RTOL)
-        self.ubd[slots] = d * (1.0 + LB_RTOL)
-        if far.any():
-            self.lbd[slots[far]] = 0.0
-            self.ubd[slots[far]] = np.inf
+        self.lbd[slots] = lbd
+        self.ubd[slots] = ubd
+
+    def _carry(self, manifold: Manifold, x: np.ndarray, sure: float) -> None:
+        """Move the bound entries from the anchor to ``x`` (one Log), dropping those that became useless."""
+        step = manifold.log(self.anchor, x, check=False, strict=False)
+        dist = math.sqrt(float(step @ step))
+        if not dist == dist:  # no Log from the old anchor: the bounds cannot be carried
+            self._keep(_EMPTY_I)
+            return
+        delta = dist * (1.0 + LB_RTOL) + CHORD_ATOL
+        m = self.m
+        lbd, ubd = self.lbd[:m], self.ubd[:m]
+        lbd -= delta
+        ubd += delta
+        keep = (lbd > 0.0) & (ubd < sure)
+        if not keep.all():
+            self._keep(np.flatnonzero(keep))
+
+    def _keep(self, keep: np.ndarray) -> None:
+        """Keep only the bound entries ``keep`` (positions, increasing)."""
+        self.slot_of[self.idx[: self.m]] = -1
+        k = keep.shape[0]
+        for arr in (self.idx, self.lbd, self.ubd):
+            arr[:k] = arr[keep]
+        self.slot_of[self.idx[:k]] = np.arange(k)
+        self.m = k
 
 
 # ============================================================== selection core
-@dataclass(frozen=True)
-class _Selection:
-    indices: np.ndarray  # (k,) int64, in rank order
-    amounts: np.ndarray  # (k,)
-    eta: np.ndarray  # (k, n); the Logs (far fallback where far)
-    far: np.ndarray  # (k,) bool
-
-
-def _cut(cum: np.ndarray, budget: float, tol: float) -> int:
-    """How many of the ranked samples the greedy takes: first prefix whose total reaches ``budget - tol``."""
-    return min(int(np.searchsorted(cum, budget - tol, side="left")) + 1, cum.shape[0])
-
-
-def _amounts(beta_sorted: np.ndarray, cum: np.ndarray, count: int, budget: float) -> np.ndarray:
-    """The greedy's ``pi``: whole weights, the last one clipped to the remainder."""
-    pi = beta_sorted[:count].copy()
-    if count:
-        before = float(cum[count - 2]) if count >= 2 else 0.0
-        pi[count - 1] = min(pi[count - 1], budget - before)
-    return pi
-
-
 def _select(
     manifold: Manifold,
     x: np.ndarray,
     samples: np.ndarray,
-    lb_base: np.ndarray,
+    bounds: _ChordBounds,
     beta: np.ndarray,
     budget: float,
     weighted: bool,
     cache: _DistanceCache | None = None,
-) -> _Selection:
-    """Greedy mass selection by score (``d^2 / beta^2`` or ``d^2``): see the module docstring."""
-    tol = budget * MASS_RTOL
-    curvature = float(manifold.curvature_bound())
-    radius = float(manifold.log_radius)
-    radius2 = radius * radius
+) -> tuple[list[tuple], list[float]]:
+    """Greedy mass selection by score (``d^2 / beta^2`` or ``d^2``): see the module docstring.
+
+    Returns the taken candidates in rank order, as ``(score, index, beta,
+    _Exact)`` tuples, and the mass taken from each.
+    """
+    thr = budget - budget * MASS_RTOL
+    radius2 = float(manifold.log_radius) ** 2
     if cache is None:
-        lb = _chord_lower_bound(samples, lb_base, x)
-    else:
-        if not cache.move_to(manifold, x) or cache.lb is None:
-            cache.lb = _chord_lower_bound(samples, lb_base, x)
-        lb = cache.lb
-        cache.tighten(lb, radius)
-    active = beta > 0.0
-    if weighted:
-        key = np.full(beta.shape[0], np.inf)
-        np.divide(lb, beta * beta, out=key, where=active)
-    else:
-        key = np.where(active, lb, np.inf)
+        here: dict[int, _Exact] = {}
+        rows = _Rows(x)
+        lb_memo: list[np.ndarray] = []
 
-    n_active = int(np.count_nonzero(active))
-    if n_active > FIRST_BLOCK:
-        part = np.argpartition(key, FIRST_BLOCK)
-        order = np.sort(part[:FIRST_BLOCK])
-        rest_lb = float(key[part[FIRST_BLOCK]])
-        full = False
+        def full_lb() -> np.ndarray:
+            if not lb_memo:
+                lb_memo.append(bounds.all(x))
+            return lb_memo[0]
     else:
-        order = np.flatnonzero(active)
-        rest_lb = math.inf
-        full = True
-    order = order[np.argsort(key[order], kind="stable")]
-    okey = key[order]
+        cache.move(manifold, x)
+        here, rows = cache.here, cache.rows
+        chord = cache.m == 0  # no carried bound raises lb here
 
-    vis_i: list[np.ndarray] = []
-    vis_s: list[np.ndarray] = []
-    vis_far: list[np.ndarray] = []
-    vis_eta: list[np.ndarray] = []
-    p = 0  # order[:p] are visited
+        def full_lb() -> np.ndarray:
+            return cache.full_lb(bounds)
+    # The candidates in visiting order (increasing key, a lower bound of the score), as
+    # lists: for the few a step visits, Python work beats numpy calls. Every candidate
+    # not listed has a score >= rest; full: every candidate is listed.
+    o_l: list[int] = []
+    k_l: list[float] = []
+    b_l: list[float] = []
+    lb_l: list[float] = []
+    keys: list = []  # [active, key, n_active], made on first use
+
+    def all_keys() -> list:
+        if not keys:
+            lb = full_lb()
+            active = beta > 0.0
+            if weighted:
+                key = np.full(beta.shape[0], np.inf)
+                np.divide(lb, beta * beta, out=key, where=active)
+            else:
+                key = np.where(active, lb, np.inf)
+            keys.extend((active, key, int(np.count_nonzero(active))))
+        return keys
+
+    def extend(p: int, block: int) -> tuple[float, bool]:
+        """List the ``block`` next candidates after the visited ``o_l[:p]`` (all if fewer); ``(rest, full)``."""
+        active, key, n_active = all_keys()
+        if n_active - p <= block:
+            if p:
+                seen = np.zeros(beta.shape[0], dtype=bool)
+                seen[o_l[:p]] = True
+                more = np.flatnonzero(active & ~seen)
+            else:
+                more = np.flatnonzero(active)
+            rest_key, done = math.inf, True
+        else:
+            k = key
+            if p:
+                k = key.copy()
+                k[o_l[:p]] = np.inf
+            part = np.argpartition(k, block)
+            more = part[:block]
+            rest_key, done = float(k[part[block]]), False
+        km = key[more]
+        o = np.argsort(km, kind="stable")
+        more = more[o]
+        ks = km[o].tolist()
+        del o_l[p:], k_l[p:], b_l[p:], lb_l[p:]
+        o_l.extend(more.tolist())
+        k_l.extend(ks)
+        b_l.extend(beta[more].tolist())
+        lb_l.extend(full_lb()[more].tolist() if weighted else ks)
+        return rest_key, done
+
+    def list_these(idx: list[int], lbs: list[float], bs: list[float]) -> None:
+        """List the candidates ``idx`` (with their ``lb`` and weights; weight 0: left out) by key."""
+        if weighted:
+            items = sorted([(c / (b * b or _TINY), j, b, c) for j, b, c in zip(idx, bs, lbs) if b > 0.0])
+        else:
+            items = sorted([(c, j, b, c) for j, b, c in zip(idx, bs, lbs) if b > 0.0])
+        if items:
+            ks, js, bs, cs = zip(*items)
+            k_l.extend(ks)
+            o_l.extend(js)
+            b_l.extend(bs)
+            lb_l.extend(cs)
+
+    listing = None if cache is None else cache.listing
+    previous = None if cache is None or cache.tracking else cache.previous
+    if weighted and listing is not None and cache.beta_cap > 0.0:
+        # Stage A where Stage B listed candidates by lb: the same ones keyed by lb / beta^2. Weights
+        # only decrease, so beta_cap bounds each of them, and rest / beta_cap^2 the other scores.
+        list_these(listing.idx, listing.lbs, beta[listing.idx].tolist())
+        full = listing.full
+        rest = math.inf if full else max(listing.rest, 0.0) / (cache.beta_cap * cache.beta_cap)
+    elif not weighted and previous is not None and len(previous.idx) <= REUSE_MAX and previous.rest_at(x) > 0.0:
+        # Stage B one move after the last: the candidates listed there, whose bound carries over.
+        rest, full = previous.rest_at(x), previous.full
+        idx = np.array(previous.idx)
+        list_these(previous.idx, bounds.some(x, idx).tolist(), beta[idx].tolist())
+    else:
+        rest, full = extend(0, FIRST_BLOCK)
+    vis: list[tuple] = []  # visited: (score, index, beta, _Exact)
+    cum: list[float] = []
+    p = 0  # o_l[:p] are visited
     mass_chunk = 0
     count = 0
+    n_exact = 0
     while True:
         total = 0.0
-        if vis_i:
-            vi = np.concatenate(vis_i) if len(vis_i) > 1 else vis_i[0]
-            vs = np.concatenate(vis_s) if len(vis_s) > 1 else vis_s[0]
-            o = np.lexsort((vi, vs))
-            si, ss = vi[o], vs[o]
-            cum = np.cumsum(beta[si])
-            total = float(cum[-1])
-        if p < order.shape[0]:
-            t = float(okey[p])
-        else:
-            t = math.inf if full else rest_lb
-        if total >= budget - tol:
-            count = _cut(cum, budget, tol)
-            s_star = float(ss[count - 1])
-            if s_star < t or math.isinf(t):
+        if vis:
+            vis.sort()  # by (score, index)
+            cum = list(itertools.accumulate([item[2] for item in vis]))
+            total = cum[-1]
+        n_listed = len(o_l)
+        # The smallest key not visited (listed keys may exceed rest where a listing is reused).
+        t = min(k_l[p], rest) if p < n_listed else rest
+        if total >= thr:
+            count = bisect.bisect_left(cum, thr) + 1
+            s_star = vis[count - 1][0]
+            if s_star < t or t == math.inf:
                 break
-            # Unvisited candidates with lb <= s_star may still rank before the cut.
-            if not full and (p == order.shape[0] or (okey[-1] <= s_star and rest_lb <= s_star)):
-                order, okey, full = _expand(order, p, active, key)
-            end = max(p + int(np.searchsorted(okey[p:], s_star, side="right")), p + 1)
+            # Unvisited candidates with key <= s_star may still rank before the cut.
+            if not full and rest <= s_star:
+                rest, full = extend(p, EXPAND_FACTOR * max(n_listed, FIRST_BLOCK))
+            end = max(bisect.bisect_right(k_l, s_star, p), p + 1)
         else:
-            if math.isinf(t):
-                count = si.shape[0] if vis_i else 0
+            if t == math.inf:
+                count = len(vis)
                 break  # every candidate visited: the mass left is less than the budget
-            need = budget - tol - total
-            if p == order.shape[0]:
-                order, okey, full = _expand(order, p, active, key)
-            ahead = np.cumsum(beta[order[p:]])
+            need = thr - total
+            if p == n_listed:
+                rest, full = extend(p, EXPAND_FACTOR * max(n_listed, FIRST_BLOCK))
+            ahead = list(itertools.accumulate(b_l[p:]))
             if ahead[-1] < need and not full:
-                order, okey, full = _expand(order, p, active, key)
-                ahead = np.cumsum(beta[order[p:]])
-            n_need = min(int(np.searchsorted(ahead, need, side="left")) + 1, ahead.shape[0])
+                rest, full = extend(p, EXPAND_FACTOR * max(len(o_l), FIRST_BLOCK))
+                ahead = list(itertools.accumulate(b_l[p:]))
+            n_need = min(bisect.bisect_left(ahead, need) + 1, len(ahead))
             # Also the candidates whose lb is within the expected chord-to-geodesic gap
             # of the last one needed (d^2 ~ chord^2 (1 + K chord^2 / 12)): one batch, not two.
-            last = order[p + n_need - 1]
-            reach = float(okey[p + n_need - 1]) * (1.0 + GAP_FACTOR * curvature * max(float(lb[last]), 0.0))
-            n_gap = int(np.searchsorted(okey[p:], reach, side="right"))
+            last = p + n_need - 1
+            reach = k_l[last] * (1.0 + GAP_FACTOR * float(manifold.curvature_bound()) * max(lb_l[last], 0.0))
+            n_gap = bisect.bisect_right(k_l, reach, p) - p
             mass_chunk = max(min(max(n_gap, n_need + MARGIN), 2 * n_need + 8), 2 * mass_chunk)
-            end = min(p + mass_chunk, order.shape[0])
-        idx = order[p:end]
-        d2, far, eta = _exact(manifold, x, samples, idx, lb[idx] < radius2, cache)
-        vis_i.append(idx)
-        vis_s.append(d2 / (beta[idx] * beta[idx]) if weighted else d2)
-        vis_far.append(far)
-        vis_eta.append(eta)
+            end = min(p + mass_chunk, len(o_l))
+            if here:  # what is known already costs nothing: stop the batch at the first unknown one
+                first = next((pos for pos in range(p, end) if o_l[pos] not in here), end)
+                if first >= p + n_need:
+                    end = first
+        todo = []
+        for pos in range(p, end):
+            e = here.get(o_l[pos])
+            if e is None:
+                todo.append(pos)
+            else:
+                b = b_l[pos]
+                vis.append((e[_D2] / (b * b or _TINY) if weighted else e[_D2], o_l[pos], b, e))
+        if todo:
+            idx = [o_l[pos] for pos in todo]
+            tryable = [lb_l[pos] < radius2 for pos in todo]
+            if not weighted and cache is not None and p == 0:
+                # Stage A follows at this point: add its likely candidates to this Log call.
+                for pos in _likely_for_stage_a(b_l, lb_l, budget):
+                    if pos >= end and o_l[pos] not in here:
+                        idx.append(o_l[pos])
+                        tryable.append(lb_l[pos] < radius2)
+            n_exact += len(idx)
+            _exact(manifold, x, samples, idx, tryable, here, rows)
+            for pos in todo:
+                j, b = o_l[pos], b_l[pos]
+                e = here[j]
+                vis.append((e[_D2] / (b * b or _TINY) if weighted else e[_D2], j, b, e))
         p = end
 
-    if count == 0:
-        return _Selection(_EMPTY_I, _EMPTY_F, np.zeros((0, x.shape[0])), _EMPTY_B)
-    taken = si[:count]
-    pi = _amounts(beta[taken], cum, count, budget)
-    sel = o[:count]
-    far = (np.concatenate(vis_far) if len(vis_far) > 1 else vis_far[0])[sel]
-    eta = (np.concatenate(vis_eta) if len(vis_eta) > 1 else vis_eta[0])[sel]
-    if far.any():
-        eta[far] = _far_tangent(manifold, x, samples[taken[far]])
-    return _Selection(taken.astype(np.int64, copy=False), pi, eta, far)
-
-
-def _expand(order: np.ndarray, p: int, active: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Order every unvisited candidate (the head ran out): visited ``order[:p]`` then the rest by key."""
-    seen = np.zeros(active.shape[0], dtype=bool)
-    seen[order[:p]] = True
-    rest = np.flatnonzero(active & ~seen)
-    rest = rest[np.argsort(key[rest], kind="stable")]
-    order = np.concatenate([order[:p], rest])
-    return order, key[order], True
-
-
-def _exact(
-    manifold: Manifold,
-    x: np.ndarray,
-    samples: np.ndarray,
-    idx: np.ndarray,
-    tryable: np.ndarray,
-    cache: _DistanceCache | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Squared distances of a batch: exact where the Log exists, else the squared chord.
-
-    Returns ``d2`` (k,), ``far`` (k,) bool and ``eta`` (k, n) (zero rows where
-    far). Uses and fills ``cache`` at ``x``.
-    """
-    hit = None
     if cache is not None:
-        hit, slots = cache.lookup(idx)
-        if hit.all():
-            return cache.d2[slots], cache.far[slots], cache.eta[slots]
-        if not hit.any():
-            hit = None
-    todo = slice(None) if hit is None else ~hit
-    ti = idx[todo]
-    q = samples[ti]
-    tr = tryable[todo]
-    if tr.all():
-        eta, ok = _log_batch(manifold, x, q)
+        cache.note(n_exact)
+        if not weighted:
+            cache.listing = _Listing(cache.anchor, o_l, lb_l, rest, full, chord)
+    if count == 0:
+        return [], []
+    taken = vis[:count]
+    pi = [item[2] for item in taken]
+    before = cum[count - 2] if count >= 2 else 0.0
+    pi[-1] = min(pi[-1], budget - before)
+    return taken, pi
+
+
+def _likely_for_stage_a(b_l: list[float], lb_l: list[float], budget: float) -> list[int]:
+    """Positions of the listed candidates Stage A will likely visit first: by ``lb / beta^2``, the
+    mass ``budget`` and ``PREDICT_MARGIN`` more."""
+    keys = [c / (b * b or _TINY) for b, c in zip(b_l, lb_l)]
+    order = sorted(range(len(b_l)), key=keys.__getitem__)
+    mass = 0.0
+    n = 0
+    for n, pos in enumerate(order, 1):
+        mass += b_l[pos]
+        if mass >= budget:
+            break
+    return order[: n + PREDICT_MARGIN]
+
+
+def _exact(manifold: Manifold, x: np.ndarray, samples: np.ndarray, idx: list[int], tryable: list[bool],
+           here: dict[int, _Exact], rows: _Rows) -> None:
+    """Exact squared distances of a batch into ``here``: ``|Log|^2`` where the Log exists, else the squared chord.
+
+    One ``manifold.log(..., strict=False)`` call for the candidates that may
+    have a Log (``tryable``: ``lb < log_radius^2``); its NaN rows are the
+    pairs whose Log is unavailable (far).
+    """
+    q = samples[idx]
+    if all(tryable):
+        eta = manifold.log(rows.get(len(idx)), q, check=False, strict=False)
     else:
-        eta = np.zeros_like(q)
-        ok = np.zeros(q.shape[0], dtype=bool)
-        if tr.any():
-            eta[tr], ok[tr] = _log_batch(manifold, x, q[tr])
+        eta = np.full(q.shape, np.nan)
+        tr = [r for r, t in enumerate(tryable) if t]
+        if tr:
+            eta[tr] = manifold.log(rows.get(len(tr)), q[tr], check=False, strict=False)
     d2 = np.einsum("ij,ij->i", eta, eta)
-    far = ~ok
-    if far.any():
+    d2_l = d2.tolist()
+    far = [d != d for d in d2_l]  # NaN: no Log
+    if any(far):
         diff = q[far] - x
         d2[far] = np.einsum("ij,ij->i", diff, diff)
-    if cache is None:
-        return d2, far, eta
-    if hit is None:
-        cache.store(ti, slots, d2, far, eta)
-        return d2, far, eta
-    k = idx.shape[0]
-    out_d2, out_far, out_eta = np.empty(k), np.empty(k, dtype=bool), np.empty((k, x.shape[0]))
-    hs = slots[hit]
-    out_d2[hit], out_far[hit], out_eta[hit] = cache.d2[hs], cache.far[hs], cache.eta[hs]
-    out_d2[todo], out_far[todo], out_eta[todo] = d2, far, eta
-    cache.store(ti, slots[todo], d2, far, eta)  # after reading the hits: storing may evict entries
-    return out_d2, out_far, out_eta
+        d2_l = d2.tolist()
+    for r, j in enumerate(idx):
+        here[j] = (d2_l[r], far[r], eta, r)
+
+
+def _selection(manifold: Manifold, x: np.ndarray, samples: np.ndarray, taken: list[tuple],
+               pi: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(indices, amounts, eta, far)`` of a non-empty selection, in rank order; the far fallback applied."""
+    exact = [item[3] for item in taken]
+    etas = exact[0][_ETAS]
+    if all(e[_ETAS] is etas for e in exact):
+        eta = etas[[e[_ROW] for e in exact]]
+    else:
+        eta = np.array([e[_ETAS][e[_ROW]] for e in exact])
+    indices = np.array([item[1] for item in taken], dtype=np.int64)
+    far = np.array([e[_FAR] for e in exact], dtype=bool)
+    if far.any():
+        eta[far] = _far_tangent(manifold, x, samples[indices[far]])
+    return indices, np.array(pi), eta, far
 
 
 # ============================================================== Stage A
@@ -591,8 +778,8 @@ def select_local_mass(
         Mass taken from each, ``0 < pi_j <= beta_j``.
     """
     x, samples, beta, alpha = _inputs(manifold, x, samples, beta, alpha, check)
-    sel = _select(manifold, x, samples, _lower_bound_base(_sq(samples)), beta, alpha, True)
-    return sel.indices, sel.amounts
+    taken, pi = _select(manifold, x, samples, _ChordBounds(samples), beta, alpha, True)
+    return np.array([item[1] for item in taken], dtype=np.int64), np.array(pi)
 
 
 def _inputs(manifold: Manifold, x: object, samples: object, beta: object, alpha: object, check: bool):
@@ -695,18 +882,30 @@ def stage_a(
             raise ConfigError(f"lqr: solved for d = {lqr.d}, the manifold has dimension {manifold.dim}")
     x, samples, beta, alpha = _inputs(manifold, x, samples, beta, alpha, check)
     k_p, k_v = lqr.first_gain_scalars
-    return _stage_a(manifold, x, np.asarray(v, dtype=np.float64), samples, _lower_bound_base(_sq(samples)),
+    return _stage_a(manifold, x, np.asarray(v, dtype=np.float64), samples, _ChordBounds(samples),
                     beta, alpha, k_p, k_v)
 
 
-def _stage_a(manifold, x, v, samples, lb_base, beta, alpha, k_p, k_v, cache=None) -> StageAResult:
-    sel = _select(manifold, x, samples, lb_base, beta, alpha, True, cache)
-    if sel.indices.shape[0] == 0:
+def _stage_a(manifold, x, v, samples, bounds, beta, alpha, k_p, k_v, cache=None) -> StageAResult:
+    taken, pi = _select(manifold, x, samples, bounds, beta, alpha, True, cache)
+    if not taken:
         return _brake(manifold, x, v, k_v)
-    eta = sel.eta
-    eta_lin = sel.amounts @ eta / sel.amounts.sum()
-    rho = float(np.sqrt(np.max(np.einsum("ij,ij->i", eta, eta))))
-    return StageAResult(sel.indices, sel.amounts, eta, sel.far, eta_lin, k_p * eta_lin - k_v * v, rho, x.copy(), manifold)
+    if len(taken) == 1 and not taken[0][3][_FAR]:
+        # One sample (the usual case): the same arithmetic as below, in Python floats.
+        (_, j, _, e), a = taken[0], pi[0]
+        el = e[_ETAS][e[_ROW]].tolist()
+        eta_lin_l = [(a * t) / a for t in el]
+        u = np.array([k_p * t - k_v * w for t, w in zip(eta_lin_l, v.tolist())])
+        return StageAResult(np.array([j]), np.array([a]), np.array([el]), _FALSE_1, np.array(eta_lin_l), u,
+                            math.sqrt(e[_D2]), x.copy(), manifold)
+    indices, amounts, eta, far = _selection(manifold, x, samples, taken, pi)
+    eta_lin = amounts @ eta / amounts.sum()
+    if any(item[3][_FAR] for item in taken):
+        rho = float(np.sqrt(np.max(np.einsum("ij,ij->i", eta, eta))))
+    else:  # |eta_j|^2 is the d2 found with it
+        rho = math.sqrt(max(item[3][_D2] for item in taken))
+    u = np.array([k_p * e - k_v * w for e, w in zip(eta_lin.tolist(), v.tolist())])
+    return StageAResult(indices, amounts, eta, far, eta_lin, u, rho, x.copy(), manifold)
 
 
 def _brake(manifold: Manifold, x: np.ndarray, v: np.ndarray, k_v: float) -> StageAResult:
@@ -747,7 +946,13 @@ def update(
         u = manifold.check_tangent(x, u, "u")
     v = np.asarray(v, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
-    return manifold.exp_transport(x, dt * v + (0.5 * dt * dt) * u, v + dt * u, check=False)
+    h = 0.5 * dt * dt
+    if v.ndim == 1 and u.shape == v.shape:  # one agent: the same arithmetic in Python floats
+        vl, ul = v.tolist(), u.tolist()
+        step = np.array([dt * a + h * b for a, b in zip(vl, ul)])
+        vel = np.array([a + dt * b for a, b in zip(vl, ul)])
+        return manifold.exp_transport(x, step, vel, check=False)
+    return manifold.exp_transport(x, dt * v + h * u, v + dt * u, check=False)
 
 
 # ============================================================== Stage B
@@ -786,8 +991,8 @@ def stage_b(
         ``0 < taken_j <= beta_j``, summing to ``min(alpha, sum beta)``.
     """
     x, samples, beta, alpha = _inputs(manifold, x_next, samples, beta, alpha, check)
-    sel = _select(manifold, x, samples, _lower_bound_base(_sq(samples)), beta, alpha, False)
-    return sel.indices, sel.amounts
+    taken, pi = _select(manifold, x, samples, _ChordBounds(samples), beta, alpha, False)
+    return np.array([item[1] for item in taken], dtype=np.int64), np.array(pi)
 
 
 # ============================================================== alpha
@@ -871,14 +1076,15 @@ class AgentController:
         self.manifold = manifold
         self.agent_id = int(agent_id)
         self._samples = samples
-        self._lb_base = _lower_bound_base(_sq(samples))
+        self._bounds = _ChordBounds(samples)
         self._ledger = Ledger(agent_id, weights)
         self.lqr = cached_solution(self.alpha, self.dt, horizon, w_f, manifold.dim)
         self._k_p, self._k_v = self.lqr.first_gain_scalars
         self._steps = 0
         self._pending = False
-        self._neighbour_versions: list[dict[int, int]] = []
-        self._cache = _DistanceCache(samples.shape[0], manifold.ambient_dim)
+        self._mass_at, self._mass = -1, 0.0  # the belief's total mass, at ledger.changes == _mass_at
+        self._heard: list[LedgerDelta] = []
+        self._cache = _DistanceCache(samples.shape[0], float(weights.max()) if weights.shape[0] else 0.0)
 
     # -------------------------------------------------------------- state
     @property
@@ -899,10 +1105,15 @@ class AgentController:
     @property
     def done(self) -> bool:
         """``steps >= capacity``, or the belief holds no more than ``MASS_RTOL * alpha``."""
-        return self._is_done(self._ledger.belief())
+        return self._is_done(self._ledger.belief_view)
 
     def _is_done(self, belief: np.ndarray) -> bool:
-        return self._steps >= self.capacity or float(belief.sum()) <= MASS_RTOL * self.alpha
+        if self._steps >= self.capacity:
+            return True
+        changes = self._ledger.changes
+        if changes != self._mass_at:
+            self._mass_at, self._mass = changes, float(belief.sum())
+        return self._mass <= MASS_RTOL * self.alpha
 
     # -------------------------------------------------------------- method
     def plan(self, x: object, v: object, check: bool = True) -> StageAResult:
@@ -924,11 +1135,11 @@ class AgentController:
             v = check_shape(m.check_tangent(x, v, "v"), (m.ambient_dim,), "v")
         x = np.asarray(x, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
-        belief = self._ledger.belief()
+        belief = self._ledger.belief_view
         if self._is_done(belief):
             self._pending = False
             return _brake(m, x, v, self._k_v)
-        res = _stage_a(m, x, v, self._samples, self._lb_base, belief, self.alpha, self._k_p, self._k_v, self._cache)
+        res = _stage_a(m, x, v, self._samples, self._bounds, belief, self.alpha, self._k_p, self._k_v, self._cache)
         self._steps += 1
         self._pending = True
         return res
@@ -952,44 +1163,43 @@ class AgentController:
         if not self._pending:
             return 0.0
         self._pending = False
-        sel = _select(self.manifold, np.asarray(x, dtype=np.float64), self._samples, self._lb_base,
-                      self._ledger.belief(), self.alpha, False, self._cache)
-        if sel.indices.shape[0] == 0:
+        taken, pi = _select(self.manifold, np.asarray(x, dtype=np.float64), self._samples, self._bounds,
+                            self._ledger.belief_view, self.alpha, False, self._cache)
+        if not taken:
             return 0.0
-        o = np.argsort(sel.indices)
-        self._ledger.record(sel.indices[o], sel.amounts[o], check=False)
-        return float(sel.amounts.sum())
+        if len(taken) == 1:
+            self._ledger.record_one(taken[0][1], pi[0])
+            return pi[0]
+        by_index = sorted(zip([item[1] for item in taken], pi))
+        self._ledger.record(np.array([j for j, _ in by_index]), np.array([a for _, a in by_index]), check=False)
+        return float(np.array(pi).sum())
 
     # -------------------------------------------------------------- Stage C
     def outgoing(self) -> LedgerDelta:
         """The delta to broadcast: what the neighbours heard last may lack.
 
-        Built by :meth:`Ledger.delta_for` against the versions the senders of
-        the last :meth:`incoming` reported (everything new since the previous
-        call when none). Every known agent missing from it gets an empty
-        entry (``since = complete = version`` = this ledger's version of it),
-        so receivers learn this agent's versions of everyone and need not
-        resend what it already holds.
+        :meth:`Ledger.delta_for` against the versions the senders of the
+        last :meth:`incoming` held (:attr:`LedgerDelta.sender_versions`;
+        everything new since the previous call when none). The delta's own
+        ``held`` tells its receivers this agent's versions of everyone, so
+        that they need not resend what it already holds.
         """
-        led = self._ledger
-        delta = led.delta_for(self._neighbour_versions)
-        extra = {q: ver for q, ver in led.versions().items() if ver > 0 and q not in delta.agents}
-        if not extra:
-            return delta
-        agents = dict(delta.agents)
-        for q, ver in extra.items():
-            agents[q] = AgentDelta(ver, ver, ver, _EMPTY_I, _EMPTY_F, _EMPTY_I)
-        return LedgerDelta(delta.n_samples, agents)
+        return self._ledger.delta_for_heard(self._heard)
 
     def incoming(self, deltas: Sequence[LedgerDelta], check: bool = True) -> int:
-        """Merge the neighbours' deltas in the given order; remember their versions.
+        """Merge the neighbours' deltas (as merging them in the given order); remember their versions.
+
+        A sender's versions are its delta's :attr:`LedgerDelta.sender_versions`:
+        its ``held``, or for a delta without ``held`` (one built by hand) the
+        ``complete`` of its agent entries, which the sender holds too.
 
         Parameters
         ----------
         deltas : Sequence[LedgerDelta]
             What the agents in range sent this tick (possibly none).
         check : bool
-            Validate each delta's entries (see :meth:`Ledger.merge`).
+            Validate each delta's entries (see :meth:`Ledger.merge_many`);
+            nothing is merged if one fails.
 
         Returns
         -------
@@ -1002,22 +1212,12 @@ class AgentController:
             A delta for another number of samples, or (with ``check``) one
             whose entries do not validate.
         """
-        grown = 0
-        versions: list[dict[int, int]] = []
         n = self._ledger.n_samples
         for d in deltas:
             if d.n_samples != n:
                 raise ProtocolError(f"deltas: a delta for {d.n_samples} samples, this ledger has {n}")
-            versions.append({int(q): int(a.complete) for q, a in d.agents.items()})
-            # Version-only entries (no samples, since >= complete) change nothing but the
-            # versions just read; merging them would only cost their validation.
-            body = {q: a for q, a in d.agents.items() if a.n_entries or a.since < a.complete}
-            if len(body) < len(d.agents):
-                if not body:
-                    continue
-                d = LedgerDelta(d.n_samples, body)
-            grown += self._ledger.merge(d, check=check)
-        self._neighbour_versions = versions
+        grown = self._ledger.merge_many(deltas, check=check) if deltas else 0
+        self._heard = list(deltas)
         return grown
 
 

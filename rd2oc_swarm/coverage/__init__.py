@@ -15,7 +15,7 @@ from .targets import Target, load_target, save_target, uniform_target, wrapped_g
 if TYPE_CHECKING:
     from .metrics import GroundCost, W2Result, coverage_progress, w2, w2_result, w2_static
 
-_LAZY = {"GroundCost", "W2Result", "coverage_progress", "w2", "w2_result", "w2_static"}
+_LAZY = {"GroundCost", "W2Result", "coverage_progress", "w2", "w2_pair", "w2_result", "w2_static"}
 
 __all__ = [
     "AgentDelta",
@@ -29,6 +29,7 @@ __all__ = [
     "save_target",
     "uniform_target",
     "w2",
+    "w2_pair",
     "w2_result",
     "w2_static",
     "wrapped_gaussian_mixture",

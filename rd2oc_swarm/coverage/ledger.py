@@ -32,6 +32,18 @@ An agent that restarts under the same id learns its own past entries from its
 neighbours like any other's, and continues its stamps above the highest one it
 has seen.
 
+Exchanging, and what it costs
+-----------------------------
+An agent builds its delta with :meth:`Ledger.delta_for_heard` from the deltas
+it heard last (their :attr:`LedgerDelta.held`: what each sender held), and
+merges what it hears with :meth:`Ledger.merge_many`: the same ledger as
+merging the deltas one by one in that order, with the agent entries that
+cannot carry news (an agent's version already held, or neither entries nor
+versions) skipped from a table of every delta's entries at once, and the
+entries of the rest applied in one pass over a concatenated index space
+(numpy, or plain Python for a few). Skipping an agent entry whose version is
+held is exact because a held version is a true claim (see above).
+
 Wire format
 -----------
 :meth:`LedgerDelta.to_wire` gives a dict of msgpack-able types::
@@ -53,8 +65,11 @@ that does not validate.
 
 from __future__ import annotations
 
+import bisect
+import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from types import MappingProxyType
 
 import numpy as np
@@ -72,6 +87,8 @@ MAX_WIRE_AGENTS = 65_536
 MAX_RANGES = 64
 #: Largest number of samples a ledger accepts (indices travel as int32).
 MAX_SAMPLES = 2**31 - 1
+#: A merge of at most this many entries runs in Python, not numpy (cheaper for few).
+SMALL_MERGE = 128
 
 _WIRE_DTYPES = {
     "idx": ("<i4", "<i8"),
@@ -121,6 +138,15 @@ class AgentDelta:
         """Number of entries ``k``."""
         return int(self.indices.shape[0])
 
+    @classmethod
+    def _make(cls, version: int, since: int, complete: int, indices: np.ndarray, values: np.ndarray,
+              stamps: np.ndarray) -> AgentDelta:
+        """The same as the constructor, for the ledger's hot path (no per-field frozen setattr)."""
+        obj = object.__new__(cls)
+        obj.__dict__.update(version=version, since=since, complete=complete, indices=indices, values=values,
+                            stamps=stamps)
+        return obj
+
 
 @dataclass(frozen=True)
 class LedgerDelta:
@@ -151,10 +177,31 @@ class LedgerDelta:
         if not isinstance(self.held, MappingProxyType):
             object.__setattr__(self, "held", MappingProxyType(dict(self.held)))
 
-    @property
+    @cached_property
     def n_entries(self) -> int:
         """Total number of entries over all agents."""
         return sum(a.n_entries for a in self.agents.values())
+
+    @property
+    def sender_versions(self) -> Mapping[int, int]:
+        """What the sender surely holds: :attr:`held`; for a delta without ``held`` (built by
+        hand), the ``complete`` of its agent entries."""
+        return self.held if self.held else MappingProxyType({q: a.complete for q, a in self.agents.items()})
+
+    @cached_property
+    def _table(self) -> tuple[np.ndarray, list[tuple[int, AgentDelta]]]:
+        """The agent entries as a table, shape (5, k) of int64 (id, version, since, complete, entries), and as pairs."""
+        parts = list(self.agents.items())
+        table = np.array([(q, a.version, a.since, a.complete, a.indices.shape[0]) for q, a in parts], dtype=np.int64)
+        return np.ascontiguousarray(table.reshape(-1, 5).T), parts
+
+    @cached_property
+    def _sender(self) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`sender_versions` as arrays of ids and versions (int64)."""
+        held = self.sender_versions
+        ids = np.fromiter(held.keys(), dtype=np.int64, count=len(held))
+        versions = np.fromiter(held.values(), dtype=np.int64, count=len(held))
+        return ids, versions
 
     @property
     def nbytes(self) -> int:
@@ -353,6 +400,11 @@ def _add_range(ranges: list[tuple[int, int]], lo: int, hi: int) -> None:
     """Union the closed integer range ``[lo, hi]`` into sorted disjoint ``ranges``, in place."""
     if hi < lo:
         return
+    if len(ranges) == 1:  # the usual case: one range from version 1, extended
+        a, b = ranges[0]
+        if lo <= b + 1 and a <= hi + 1:
+            ranges[0] = (min(a, lo), max(b, hi))
+            return
     out: list[tuple[int, int]] = []
     placed = False
     for a, b in ranges:
@@ -373,6 +425,22 @@ def _add_range(ranges: list[tuple[int, int]], lo: int, hi: int) -> None:
 
 def _prefix(ranges: list[tuple[int, int]]) -> int:
     return ranges[0][1] if ranges and ranges[0][0] <= 1 else 0
+
+
+#: ``since`` given to rows that a delta leaves out (above every stamp).
+_NO_ENTRIES = np.iinfo(np.int64).max
+
+
+def _news(table: np.ndarray, ids_held: np.ndarray, versions_held: np.ndarray) -> list[int]:
+    """The agent entries of a batch (``table``: columns id, version, since, complete, entries) that
+    may carry news: positions, increasing. An entry of an agent whose version the ledger holds
+    (``ids_held``, ``versions_held``: sorted ids, their versions) carries none, nor one that has
+    neither entries nor versions."""
+    ids, version, since, complete, entries = table
+    pos = np.searchsorted(ids_held, ids)
+    np.minimum(pos, ids_held.shape[0] - 1, out=pos)
+    held = np.where(ids_held[pos] == ids, versions_held[pos], -1)
+    return np.flatnonzero((version > held) & ((entries > 0) | (since < complete))).tolist()
 
 
 # ------------------------------------------------------------------- ledger
@@ -409,14 +477,19 @@ class Ledger:
         self.n_samples = int(b0.shape[0])
         self._beta0 = b0.copy()
         self._beta0.flags.writeable = False
-        self._rows: dict[int, int] = {}  # agent id -> row; rows are kept in agent-id order
+        # Row r holds agent self._ids[r]; rows are kept in agent-id order.
+        self._ids: list[int] = []
+        self._rows: dict[int, int] = {}
         self._values = np.zeros((4, self.n_samples))
         self._stamps = np.zeros((4, self.n_samples), dtype=np.int64)
         self._max_stamp: dict[int, int] = {}
         self._ranges: dict[int, list[tuple[int, int]]] = {}
-        self._total = np.zeros(self.n_samples)
+        self._versions: dict[int, int] = {}  # _prefix(self._ranges[q]), in agent-id order
+        self._ids_arr = np.zeros(0, dtype=np.int64)  # self._ids as an array
+        self._ver_arr = np.zeros(0, dtype=np.int64)  # self._versions by row
         self._belief = self._beta0.copy()
         self._last_delta_for: dict[int, int] = {}
+        self._changes = 0
         self._row(self.owner)
 
     @property
@@ -428,42 +501,52 @@ class Ledger:
         row = self._rows.get(q)
         if row is not None:
             return row
-        n_rows = len(self._rows)
+        n_rows = len(self._ids)
         if n_rows == self._values.shape[0]:
             values = np.zeros((2 * n_rows, self.n_samples))
             stamps = np.zeros((2 * n_rows, self.n_samples), dtype=np.int64)
             values[:n_rows] = self._values[:n_rows]
             stamps[:n_rows] = self._stamps[:n_rows]
             self._values, self._stamps = values, stamps
-        row = sum(1 for other in self._rows if other < q)
+        row = sum(1 for other in self._ids if other < q)
         # Shift the rows of larger ids down by one (numpy copies overlapping slices safely).
         self._values[row + 1 : n_rows + 1] = self._values[row:n_rows]
         self._stamps[row + 1 : n_rows + 1] = self._stamps[row:n_rows]
         self._values[row] = 0.0
         self._stamps[row] = 0
-        for other in self._rows:
-            if other > q:
-                self._rows[other] += 1
-        self._rows[q] = row
+        self._ids.insert(row, q)
+        self._rows = {other: r for r, other in enumerate(self._ids)}
         self._max_stamp[q] = 0
         self._ranges[q] = []
+        self._versions[q] = 0
+        self._versions = {other: self._versions[other] for other in self._ids}
+        self._ids_arr = np.array(self._ids, dtype=np.int64)
+        self._ver_arr = np.array(list(self._versions.values()), dtype=np.int64)
         return row
 
+    def _add_versions(self, q: int, lo: int, hi: int) -> None:
+        """Union ``[lo, hi]`` into the versions known of ``q`` (a row for ``q`` exists)."""
+        ranges = self._ranges[q]
+        _add_range(ranges, lo, hi)
+        v = _prefix(ranges)
+        self._versions[q] = v
+        self._ver_arr[self._rows[q]] = v
+
     def _refresh(self, cols: np.ndarray) -> None:
-        """Recompute total and belief on columns ``cols``, summing rows in agent-id order.
+        """Recompute the belief on columns ``cols``, summing rows in agent-id order.
 
         Ledgers holding the same entries thus hold bit-identical beliefs,
         whatever order the entries arrived in.
         """
-        total = self._values[: len(self._rows), cols].sum(axis=0)
-        self._total[cols] = total
+        total = self._values[: len(self._ids), cols].sum(axis=0)
         self._belief[cols] = np.maximum(self._beta0[cols] - total, 0.0)
+        self._changes += 1
 
     # ----------------------------------------------------------------- API
     @property
     def known_agents(self) -> tuple[int, ...]:
         """Ids of every agent this ledger has a row for (the owner included), sorted."""
-        return tuple(sorted(self._rows))
+        return tuple(self._ids)
 
     def record(self, indices: object, amounts: object, check: bool = True) -> None:
         """Record the owner's own consumption this step.
@@ -491,13 +574,17 @@ class Ledger:
                 raise ValueError(f"indices: expected sample indices in [0, {self.n_samples}), got range [{idx.min()}, {idx.max()}]")
             if np.any(amt < 0):
                 raise ValueError(f"amounts: expected consumed mass >= 0, got {float(amt.min())!r}")
-        if idx.size == 0:
+        k = idx.shape[0]
+        if k == 0:
             return
-        if idx.size > 1 and (idx[1:] <= idx[:-1]).any():
+        if k == 1:
+            self.record_one(int(idx[0]), float(amt[0]))
+            return
+        if (idx[1:] <= idx[:-1]).any():
             idx, inverse = np.unique(idx, return_inverse=True)
             amt = np.bincount(inverse, weights=amt, minlength=idx.size)
-        row = self._rows[self.owner]
-        old = self._values[row, idx]
+        values = self._values[self._rows[self.owner]]
+        old = values[idx]
         new = old + amt
         grew = new > old
         if not grew.all():
@@ -505,11 +592,38 @@ class Ledger:
                 return
             idx, new = idx[grew], new[grew]
         version = self._max_stamp[self.owner] + 1
-        self._values[row, idx] = new
-        self._stamps[row, idx] = version
+        values[idx] = new
+        self._stamps[self._rows[self.owner], idx] = version
         self._max_stamp[self.owner] = version
-        _add_range(self._ranges[self.owner], version, version)
+        self._add_versions(self.owner, version, version)
         self._refresh(idx)
+
+    def record_one(self, index: int, amount: float) -> None:
+        """:meth:`record` of one entry, without checks: for hot paths with a valid index and amount.
+
+        The same result as ``record([index], [amount])``, in Python floats.
+
+        Parameters
+        ----------
+        index : int
+            Sample index in ``[0, N)``.
+        amount : float
+            Mass consumed, finite and >= 0.
+        """
+        row = self._rows[self.owner]
+        old = float(self._values[row, index])
+        new = old + amount
+        if not new > old:
+            return
+        version = self._max_stamp[self.owner] + 1
+        self._values[row, index] = new
+        self._stamps[row, index] = version
+        self._max_stamp[self.owner] = version
+        self._add_versions(self.owner, version, version)
+        # _refresh of one column, the same arithmetic
+        total = self._values[: len(self._ids), [index]].sum(axis=0)
+        self._belief[index] = max(float(self._beta0[index]) - float(total[0]), 0.0)
+        self._changes += 1
 
     def belief(self) -> np.ndarray:
         """Remaining mass as this agent believes it: ``max(beta0 - sum_q L[q], 0)``.
@@ -521,6 +635,22 @@ class Ledger:
         ndarray, shape=[N]
         """
         return self._belief.copy()
+
+    @property
+    def changes(self) -> int:
+        """A counter that grows whenever the belief changes (to cache what depends on it)."""
+        return self._changes
+
+    @property
+    def belief_view(self) -> np.ndarray:
+        """:meth:`belief` without the copy: a read-only view of the live array, shape=[N].
+
+        Its values change with every :meth:`record` and :meth:`merge`; for
+        callers that read it at once (the controller's hot path).
+        """
+        view = self._belief.view()
+        view.flags.writeable = False
+        return view
 
     def consumed(self, agent: int) -> np.ndarray:
         """``L[agent]``: cumulative mass per sample that ``agent`` consumed, as known here.
@@ -544,14 +674,14 @@ class Ledger:
         return np.zeros(self.n_samples, dtype=np.int64) if row is None else self._stamps[row].copy()
 
     def versions(self) -> dict[int, int]:
-        """The version this ledger holds of each known agent.
+        """The version this ledger holds of each known agent, in increasing id.
 
         Version ``v`` of ``q`` means: this ledger holds everything ``q``
         consumed up to its ``v``-th recorded step. It is the highest stamp
         held unless a delta arrived that skipped versions (see the module
         docstring); it never over-reports.
         """
-        return {q: _prefix(self._ranges[q]) for q in sorted(self._rows)}
+        return dict(self._versions)
 
     def delta(self, since: Mapping[int, int] | None = None) -> LedgerDelta:
         """Every entry whose stamp is newer than ``since.get(q, 0)``.
@@ -568,26 +698,47 @@ class Ledger:
             Applying it to a receiver that held ``since`` makes the receiver
             hold everything this ledger holds.
         """
-        since = {} if since is None else since
+        ids = self._ids
+        s = [0] * len(ids) if not since else list(map(since.get, ids, [0] * len(ids)))
+        return self._delta(self._check_since(s))
+
+    def _check_since(self, s: list) -> list[int]:
+        """``s`` (a version per row) as ints, or ValueError naming the first negative one."""
+        s = [int(v) for v in s]
+        if s and min(s) < 0:
+            r = next(r for r, v in enumerate(s) if v < 0)
+            raise ValueError(f"since[{self._ids[r]}]: expected a version >= 0, got {s[r]}")
+        return s
+
+    def _delta(self, s: list[int]) -> LedgerDelta:
+        """:meth:`delta` for ``s[r]`` = the since of row ``r`` (valid, >= 0)."""
+        ids, max_stamp, versions = self._ids, self._max_stamp, self._versions
+        out = [r for r, q in enumerate(ids) if max_stamp[q] > s[r]]
         agents: dict[int, AgentDelta] = {}
-        for q in sorted(self._rows):
-            row = self._rows[q]
-            s = int(since.get(q, 0))
-            if s < 0:
-                raise ValueError(f"since[{q}]: expected a version >= 0, got {s}")
-            if self._max_stamp[q] <= s:
-                continue
-            st_row = self._stamps[row]
-            idx = np.flatnonzero(st_row > s)
-            agents[q] = AgentDelta(
-                version=self._max_stamp[q],
-                since=s,
-                complete=_prefix(self._ranges[q]),
-                indices=_frozen(idx.astype(np.int64)),
-                values=_frozen(self._values[row, idx]),
-                stamps=_frozen(st_row[idx]),
-            )
-        return LedgerDelta(self.n_samples, agents, self.owner, self.versions())
+        if out:
+            n, n_rows = self.n_samples, len(ids)
+            if len(out) == 1:
+                r = out[0]
+                cols = np.flatnonzero(self._stamps[r] > s[r])
+                flat = cols + r * n
+                bounds = [0, cols.shape[0]]
+            else:
+                # One pass over every row: rows left out get a since above every stamp.
+                s_eff = np.full(n_rows, _NO_ENTRIES, dtype=np.int64)
+                s_eff[out] = [s[r] for r in out]
+                flat = np.flatnonzero(self._stamps[:n_rows] > s_eff[:, None])
+                rows, cols = np.divmod(flat, n)
+                counts = np.bincount(rows, minlength=n_rows)
+                bounds = [0, *np.cumsum(counts[out]).tolist()]
+            values = self._values.reshape(-1)[flat]
+            stamps = self._stamps.reshape(-1)[flat]
+            for arr in (cols, values, stamps):
+                arr.flags.writeable = False
+            for k, r in enumerate(out):
+                q = ids[r]
+                lo, hi = bounds[k], bounds[k + 1]
+                agents[q] = AgentDelta._make(max_stamp[q], s[r], versions[q], cols[lo:hi], values[lo:hi], stamps[lo:hi])
+        return LedgerDelta(self.n_samples, agents, self.owner, versions)
 
     def delta_for(self, neighbour_versions: Sequence[Mapping[int, int]]) -> LedgerDelta:
         """The delta to broadcast to the agents in range.
@@ -617,16 +768,60 @@ class Ledger:
         -------
         LedgerDelta
         """
+        ids = self._ids
+        zeros = [0] * len(ids)
         if len(neighbour_versions) == 0:
-            since = self._last_delta_for
+            s = list(map(self._last_delta_for.get, ids, zeros))
         else:
-            since = {q: min(int(nv.get(q, 0)) for nv in neighbour_versions) for q in self._rows}
-        out = self.delta(since)
-        self._last_delta_for = self.versions()
+            columns = [list(map(nv.get, ids, zeros)) for nv in neighbour_versions]
+            s = columns[0] if len(columns) == 1 else list(map(min, *columns))
+        out = self._delta(self._check_since(s))
+        self._last_delta_for = dict(self._versions)
+        return out
+
+    def delta_for_heard(self, heard: Sequence[LedgerDelta]) -> LedgerDelta:
+        """:meth:`delta_for` the senders of ``heard``: ``delta_for([d.sender_versions for d in heard])``.
+
+        The same delta, with the senders' versions read from each delta's
+        arrays in a few vectorized steps (a crowd's many neighbours).
+
+        Parameters
+        ----------
+        heard : Sequence[LedgerDelta]
+            The deltas heard from the neighbours (one each).
+
+        Returns
+        -------
+        LedgerDelta
+        """
+        if len(heard) == 0:
+            return self.delta_for([])
+        n_rows = len(self._ids)
+        if len(heard) == 1:
+            ids, versions = heard[0]._sender
+        else:
+            ids = np.concatenate([d._sender[0] for d in heard])
+            versions = np.concatenate([d._sender[1] for d in heard])
+        pos = np.searchsorted(self._ids_arr, ids)
+        np.minimum(pos, n_rows - 1, out=pos)
+        mine = self._ids_arr[pos] == ids
+        pos, versions = pos[mine], versions[mine]
+        # since[q]: the least version of q a neighbour holds, 0 where one has not heard of q.
+        lowest = np.full(n_rows, _NO_ENTRIES, dtype=np.int64)
+        np.minimum.at(lowest, pos, versions)
+        heard_by = np.bincount(pos, minlength=n_rows)
+        since = np.where(heard_by == len(heard), lowest, 0)
+        out = self._delta(self._check_since(since.tolist()))
+        self._last_delta_for = dict(self._versions)
         return out
 
     def merge(self, delta: LedgerDelta, check: bool = True) -> int:
         """Apply a delta: per-entry max (the newer stamp wins ties), version ranges unioned.
+
+        An agent entry whose version this ledger already holds (``version <=
+        versions()[q]``) is skipped: everything that agent did up to that
+        version is here already, so it could change nothing; so is one that
+        carries neither entries nor versions (it makes no row either).
 
         Parameters
         ----------
@@ -646,34 +841,182 @@ class Ledger:
             If ``check`` and the delta does not validate or is for another
             number of samples.
         """
-        if delta.n_samples != self.n_samples:
-            raise ProtocolError(f"delta: for {delta.n_samples} samples, this ledger has {self.n_samples}")
+        return self.merge_many((delta,), check)
+
+    def merge_many(self, deltas: Sequence[LedgerDelta], check: bool = True) -> int:
+        """Merge several deltas at once: the same ledger as merging them one by one, in order.
+
+        The entries of all of them are applied in one vectorized pass (per
+        entry, the largest ``(value, stamp)`` wins, as any merge order
+        gives); the version ranges are unioned in the given order.
+
+        Parameters
+        ----------
+        deltas : Sequence[LedgerDelta]
+        check : bool
+            Validate every delta first; nothing is merged if one fails.
+
+        Returns
+        -------
+        int
+            Number of distinct entries whose value grew.
+
+        Raises
+        ------
+        ProtocolError
+            If a delta is for another number of samples, or (with ``check``)
+            does not validate.
+        """
+        n = self.n_samples
+        for d in deltas:
+            if d.n_samples != n:
+                raise ProtocolError(f"delta: for {d.n_samples} samples, this ledger has {n}")
         if check:
-            for q, a in delta.agents.items():
-                _validate_agent_delta(q, a, self.n_samples, f"delta.agents[{q}]")
-        grown = 0
-        changed: list[np.ndarray] = []
-        for q, a in delta.agents.items():
-            q = int(q)
-            row = self._row(q)
-            _add_range(self._ranges[q], int(a.since) + 1, int(a.complete))
-            if a.n_entries == 0:
+            for d in deltas:
+                for q, a in d.agents.items():
+                    _validate_agent_delta(q, a, n, f"delta.agents[{q}]")
+        if not deltas:
+            return 0
+        # Which agent entries may carry news, from the deltas' tables at once: an agent's
+        # version this ledger holds already, or neither entries nor versions, carry none.
+        tables = [d._table for d in deltas]
+        table = tables[0][0] if len(tables) == 1 else np.concatenate([t[0] for t in tables], axis=1)
+        if table.shape[1] == 0:
+            return 0
+        news = _news(table, self._ids_arr, self._ver_arr)
+        if not news:
+            return 0
+        starts = list(itertools.accumulate([0] + [t[0].shape[1] for t in tables]))
+        # In the given order, as merging one by one would (an earlier entry may make a later one old).
+        versions, ranges = self._versions, self._ranges
+        parts: list[tuple[int, AgentDelta]] = []
+        for i, q, version in zip(news, table[0][news].tolist(), table[1][news].tolist()):
+            held = versions.get(q)
+            if held is not None and version <= held:
                 continue
-            idx = a.indices
-            cur = self._values[row, idx]
-            cur_st = self._stamps[row, idx]
-            larger = a.values > cur
-            take = larger | ((a.values == cur) & (a.stamps > cur_st))
-            if not np.any(take):
-                continue
-            grown += int(np.count_nonzero(larger))
-            cols = idx[take]
-            self._values[row, cols] = a.values[take]
-            self._stamps[row, cols] = a.stamps[take]
-            self._max_stamp[q] = max(self._max_stamp[q], int(a.stamps[take].max()))
-            if np.any(larger):
-                changed.append(idx[larger])
-        if changed:
-            cols = changed[0] if len(changed) == 1 else np.unique(np.concatenate(changed))
-            self._refresh(cols.astype(np.intp, copy=False))
+            k = bisect.bisect_right(starts, i) - 1
+            a = tables[k][1][i - starts[k]][1]
+            if held is None:
+                self._row(q)
+                versions = self._versions
+            since, complete = int(a.since), int(a.complete)
+            if complete > since:
+                r = ranges[q]
+                if len(r) == 1 and r[0][0] == 1 and since <= r[0][1]:  # extends the versions held
+                    if complete > r[0][1]:
+                        r[0] = (1, complete)
+                        versions[q] = complete
+                        self._ver_arr[self._rows[q]] = complete
+                else:
+                    self._add_versions(q, since + 1, complete)
+            if a.indices.shape[0]:
+                parts.append((q, a))
+        if not parts:
+            return 0
+        if sum(a.indices.shape[0] for _, a in parts) <= SMALL_MERGE:
+            return self._apply_few(parts)
+        return self._apply(parts)
+
+    def _apply(self, parts: list[tuple[int, AgentDelta]]) -> int:
+        """Apply the entries of ``parts`` (agent, entries) to the rows; returns the entries that grew."""
+        n, rows = self.n_samples, self._rows
+        if len(parts) == 1:
+            q, a = parts[0]
+            flat = a.indices + rows[q] * n
+            vals, sts = a.values, a.stamps
+            one_agent = True
+        else:
+            idx = np.concatenate([a.indices for _, a in parts])
+            offsets = np.repeat(np.array([rows[q] * n for q, _ in parts], dtype=np.int64),
+                                [a.indices.shape[0] for _, a in parts])
+            flat = idx + offsets
+            vals = np.concatenate([a.values for _, a in parts])
+            sts = np.concatenate([a.stamps for _, a in parts])
+            qs = {q for q, _ in parts}
+            one_agent = len(qs) == 1
+            if len(qs) < len(parts):  # an agent in several deltas: keep each entry's largest (value, stamp)
+                o = np.lexsort((sts, vals, flat))
+                flat, vals, sts = flat[o], vals[o], sts[o]
+                last = np.empty(flat.shape[0], dtype=bool)
+                last[-1] = True
+                np.not_equal(flat[1:], flat[:-1], out=last[:-1])
+                flat, vals, sts = flat[last], vals[last], sts[last]
+        vflat = self._values.reshape(-1)
+        sflat = self._stamps.reshape(-1)
+        cur = vflat[flat]
+        larger = vals > cur
+        take = larger | ((vals == cur) & (sts > sflat[flat]))
+        if not take.all():
+            if not take.any():
+                return 0
+            flat, vals, sts, larger = flat[take], vals[take], sts[take], larger[take]
+        vflat[flat] = vals
+        sflat[flat] = sts
+        max_stamp = self._max_stamp
+        if one_agent:
+            q = parts[0][0]
+            max_stamp[q] = max(max_stamp[q], int(sts.max()))
+        else:
+            top = np.zeros(len(self._ids), dtype=np.int64)
+            np.maximum.at(top, flat // n, sts)
+            for q, t in zip(self._ids, top.tolist()):
+                if t > max_stamp[q]:
+                    max_stamp[q] = t
+        grown = int(np.count_nonzero(larger))
+        if grown:
+            cols = flat[larger] % n
+            if not one_agent:
+                cols = np.unique(cols)
+            self._refresh(cols)
         return grown
+
+    def _apply_few(self, parts: list[tuple[int, AgentDelta]]) -> int:
+        """:meth:`_apply` for few entries: the same decisions, in Python."""
+        n, rows = self.n_samples, self._rows
+        flat: list[int] = []
+        vals: list[float] = []
+        sts: list[int] = []
+        agent: list[int] = []
+        for q, a in parts:
+            off = rows[q] * n
+            k = a.indices.shape[0]
+            flat.extend([off + j for j in a.indices.tolist()])
+            vals.extend(a.values.tolist())
+            sts.extend(a.stamps.tolist())
+            agent.extend([q] * k)
+        if len({q for q, _ in parts}) < len(parts):  # an agent in several deltas: each entry's largest (value, stamp)
+            best: dict[int, tuple[float, int, int]] = {}
+            for f, v, t, q in zip(flat, vals, sts, agent):
+                b = best.get(f)
+                if b is None or (v, t) > (b[0], b[1]):
+                    best[f] = (v, t, q)
+            flat = list(best)
+            vals = [b[0] for b in best.values()]
+            sts = [b[1] for b in best.values()]
+            agent = [b[2] for b in best.values()]
+        vflat = self._values.reshape(-1)
+        sflat = self._stamps.reshape(-1)
+        cur_v = vflat[flat].tolist()
+        cur_s = sflat[flat].tolist()
+        max_stamp = self._max_stamp
+        t_flat: list[int] = []
+        t_vals: list[float] = []
+        t_sts: list[int] = []
+        grew: list[int] = []
+        for f, v, t, q, cv, cs in zip(flat, vals, sts, agent, cur_v, cur_s):
+            if v > cv:
+                grew.append(f % n)
+            elif not (v == cv and t > cs):
+                continue
+            t_flat.append(f)
+            t_vals.append(v)
+            t_sts.append(t)
+            if t > max_stamp[q]:
+                max_stamp[q] = t
+        if not t_flat:
+            return 0
+        vflat[t_flat] = t_vals
+        sflat[t_flat] = t_sts
+        if grew:
+            self._refresh(np.array(sorted(set(grew)), dtype=np.int64))
+        return len(grew)

@@ -9,9 +9,11 @@ against the target ``nu = sum_j beta_j delta_{q_j}`` (normalized to mass 1):
 solved exactly by the network simplex (POT's ``ot.emd2``).
 
 Ground cost ``c = d^2``, with ``d`` the geodesic distance where the manifold
-gives it (:meth:`Manifold.dist`, exact within its ``log_radius``). Elsewhere
--- pairs where ``dist`` raises :class:`~rd2oc_swarm.errors.LogUnavailableError`,
-or whose chord is already ``>= log_radius`` -- ``d`` is the length of the
+gives it (:meth:`Manifold.dist`, exact within its ``log_radius``; asked for
+in batches with ``strict=False``, NaN where it has no answer). Elsewhere
+-- pairs where ``dist`` gives none (where the strict form raises
+:class:`~rd2oc_swarm.errors.LogUnavailableError`), or whose chord is already
+``>= log_radius`` -- ``d`` is the length of the
 shortest path in a graph: the nodes are the target samples plus, on a
 manifold with finite ``log_radius``, ``n_helpers`` area-uniform points (fixed
 seed), each joined to its ``k`` nearest neighbours (chord) by an edge of
@@ -70,10 +72,8 @@ EXACT_MARGIN = 0.05
 MARGIN_FACTOR = 1.5
 #: Longest-chord pairs probed before trying every pair directly.
 PROBE = 256
-#: A failing batch this small is retried pair by pair instead of bisected.
-SINGLES = 32
-#: Largest batch passed to one :meth:`Manifold.dist` call.
-MAX_CHUNK = 4096
+#: Largest batch passed to one :meth:`Manifold.dist` call (bounds temporary memory).
+MAX_CHUNK = 1 << 16
 #: Seed of the helper nodes (the metric is deterministic).
 HELPER_SEED = 20240611
 
@@ -127,8 +127,9 @@ class GroundCost:
 
     Build one per (manifold, samples) and pass it to :func:`w2` to reuse the
     graph and the cached rows across calls (the module docstring says what
-    is computed). It holds up to two ``V x N`` float64 tables (``V`` nodes),
-    filled row by row as nodes are used.
+    is computed); :func:`w2_pair` does that for ``w2`` and ``w2_static``. It
+    holds up to two ``V x N`` float64 tables (``V`` nodes), filled row by row
+    as nodes are used.
 
     Parameters
     ----------
@@ -189,53 +190,30 @@ class GroundCost:
         self._have_rows = np.zeros(v, dtype=bool)
 
     # ------------------------------------------------------- exact pieces
-    def exact_pairs(self, x: np.ndarray, y: np.ndarray, key: np.ndarray | None = None) -> np.ndarray:
+    def exact_pairs(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Geodesic distance of paired points, NaN where the manifold gives none.
 
-        Batches go to :meth:`Manifold.dist`; a batch that raises
-        :class:`~rd2oc_swarm.errors.LogUnavailableError` is split until the
-        failing pairs are isolated. Pairs are tried in increasing ``key``
-        (default: the chord), so that failures gather in the last batches.
+        Pairs whose chord is below ``log_radius`` go, in batches of up to
+        ``MAX_CHUNK``, to ``Manifold.dist(check=False, strict=False)``
+        (NaN where it has no answer); the others are NaN without a try.
 
         Parameters
         ----------
         x, y : ndarray, shape=[P, n]
             Valid points.
-        key : ndarray, shape=[P], optional
-            Estimates of the distance (an upper bound orders best).
 
         Returns
         -------
         ndarray, shape=[P]
         """
         out = np.full(x.shape[0], np.nan)
-        chord = np.linalg.norm(x - y, axis=1)
-        todo = np.flatnonzero(chord < self._radius) if math.isfinite(self._radius) else np.arange(x.shape[0])
-        order_by = chord if key is None else key
-        todo = todo[np.argsort(order_by[todo], kind="stable")]
-        size, start = MAX_CHUNK, 0
-        while start < todo.size:
-            part = todo[start : start + size]
-            clean = self._solve(x, y, part, out)
-            start += part.size
-            size = min(MAX_CHUNK, 2 * size) if clean else max(16, size // 4)
+        todo = np.arange(x.shape[0])
+        if math.isfinite(self._radius):
+            todo = todo[np.linalg.norm(x - y, axis=1) < self._radius]
+        for start in range(0, todo.size, MAX_CHUNK):
+            part = todo[start : start + MAX_CHUNK]
+            out[part] = self.manifold.dist(x[part], y[part], check=False, strict=False)
         return out
-
-    def _solve(self, x: np.ndarray, y: np.ndarray, part: np.ndarray, out: np.ndarray) -> bool:
-        """Fill ``out[part]``, bisecting batches that raise; True if nothing raised."""
-        stack, clean = [part], True
-        while stack:
-            p = stack.pop()
-            try:
-                out[p] = self.manifold.dist(x[p], y[p], check=False)
-            except LogUnavailableError:
-                clean = False
-                if p.size > SINGLES:
-                    h = p.size // 2
-                    stack.extend((p[:h], p[h:]))
-                elif p.size > 1:
-                    stack.extend(p[i : i + 1] for i in range(p.size))
-        return clean
 
     # -------------------------------------------------------------- graph
     def _build_graph(self):
@@ -307,7 +285,7 @@ class GroundCost:
             bound = self._graph_bound(x, node_ids)
             # d <= bound: pairs the graph puts within log_radius are within it.
             ii, jj = np.nonzero((chord < r) & (bound < r))
-            d = self.exact_pairs(x[ii], self.samples[jj], bound[ii, jj])
+            d = self.exact_pairs(x[ii], self.samples[jj])
             out[ii, jj] = d
             long = np.isfinite(d) & (d >= 0.5 * r)
             if long.any():
@@ -315,7 +293,7 @@ class GroundCost:
                 self.margin = max(self.margin, MARGIN_FACTOR * excess)
             # The rest of the pairs that may be within log_radius: the graph's excess is at most ~margin.
             ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self.margin) * r))
-            out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj], bound[ii, jj])
+            out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj])
         bad = np.isnan(out)
         if bad.any():
             rows = np.flatnonzero(bad.any(axis=1))
@@ -564,3 +542,51 @@ def w2_static(
     weights : array_like, shape=[N]
     """
     return w2(manifold, starts, 1.0, samples, weights, support="points", ground=ground)
+
+
+def w2_pair(
+    manifold: Manifold,
+    visited: object,
+    visited_weights: object,
+    starts: object,
+    samples: object,
+    sample_weights: object,
+    *,
+    support: str = "bins",
+    ground: GroundCost | None = None,
+) -> tuple[float, float]:
+    """``(w2, w2_static)`` of one run from one :class:`GroundCost` (its graph built once).
+
+    The same values as ``w2(manifold, visited, visited_weights, samples,
+    sample_weights, support=support, ground=g)`` followed by
+    ``w2_static(manifold, starts, samples, sample_weights, ground=g)`` with one
+    shared ``g``: the second call reuses the graph, the cached rows and the
+    exact-distance margin of the first (a wider margin only makes more
+    entries exact).
+
+    Parameters
+    ----------
+    manifold : Manifold
+    visited : array_like, shape=[M, n]
+        Visited positions (all agents, all steps).
+    visited_weights : float or array_like, shape=[M]
+        Mass per visit (see :func:`w2_result`).
+    starts : array_like, shape=[n_agents, n]
+        The agents' initial positions, for ``w2_static``.
+    samples : array_like, shape=[N, n]
+    sample_weights : array_like, shape=[N]
+    support : {"bins", "points"}
+        Support of the visited measure in ``w2`` (``w2_static`` always uses the points).
+    ground : GroundCost, optional
+        Built when not given.
+
+    Returns
+    -------
+    w2 : float
+    w2_static : float
+    """
+    if ground is None:
+        ground = GroundCost(manifold, samples)
+    moving = w2(manifold, visited, visited_weights, samples, sample_weights, support=support, ground=ground)
+    static = w2_static(manifold, starts, samples, sample_weights, ground=ground)
+    return moving, static

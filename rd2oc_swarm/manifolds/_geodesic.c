@@ -34,6 +34,18 @@
  * below tol; and only if m(1) > 0 (before the first conjugate point) and |v| < log_radius.
  * When shooting from the chord fails, a continuation along targets moving from x to y
  * is tried (see continuation()).
+ *
+ * Failing pairs stop as soon as their outcome is known. The lower bound is exact; the other
+ * two rules leave margins (on 3e5 random pairs over 11 shapes they changed no pair's
+ * acceptance, and a vector only where the continuation then took another path, by < 1e-13):
+ * - before shooting, when a lower bound of the distance (lower_bound()) is already at
+ *   least log_radius: no answer could be accepted (LOG_FAR);
+ * - when a shot is so close to convergence (residual <= switch_tol, a full Newton step)
+ *   that its end is known, and that end cannot be accepted: m(1) <= -REJECT_M1, or
+ *   |v| - 10 |d| >= (1 + REJECT_LENGTH_REL) log_radius with |m(1)| >= REJECT_M1_LENGTH;
+ * - when full-step iterations stop reducing the residual (STALL_ITER in a row without
+ *   halving the best residual so far): Newton is cycling, the shot has failed.
+ * The continuation still follows a rejected or failed shot from the chord, as before.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -61,7 +73,7 @@ typedef struct {
 
 /* log status codes, mirrored by _kernel.py */
 enum { LOG_OK = 0, LOG_CHORD_FAR = 1, LOG_DEGENERATE = 2, LOG_NO_CONVERGENCE = 3,
-       LOG_NOT_MINIMIZING = 4, LOG_TOO_LONG = 5 };
+       LOG_NOT_MINIMIZING = 4, LOG_TOO_LONG = 5, LOG_FAR = 6 };
 
 /* modes: which equations ride along with the geodesic (x[0..2], p[3..5]) */
 enum { MODE_X = 0, MODE_W = 1, MODE_M = 2 };  /* +W[6..8] / +m, m' [6..7] */
@@ -72,6 +84,11 @@ enum { MODE_X = 0, MODE_W = 1, MODE_M = 2 };  /* +W[6..8] / +m, m' [6..7] */
 #define ACCEPT_SAFETY 10.0  /* factor on the quadratic remainder estimate */
 #define CONT_ITER 12        /* Newton iterations per intermediate continuation target */
 #define CONT_MAX_TRIES 32   /* continuation shots per pair */
+#define STALL_ITER 6        /* full-step iterations without halving the best residual: failed */
+#define REJECT_M1 1e-2      /* a nearly converged shot with m(1) <= -REJECT_M1 is past a conjugate point */
+#define REJECT_M1_LENGTH 1e-3       /* the length rule needs |m(1)| at least this (a stable end) */
+#define REJECT_LENGTH_REL 1e-4      /* ... and |v| - 10 |d| >= (1 + this) log_radius */
+#define FAR_REL 1e-6        /* LOG_FAR when the lower bound is >= (1 + FAR_REL) log_radius */
 
 /* DOP853 (Dormand & Prince; Hairer, Norsett & Wanner) 8th-order solution: A[i][j] for the
    12 stages and the weights B[j], the nonzero ones only. Copied with full precision (Python's
@@ -450,9 +467,13 @@ typedef struct {
     int coarse_only;       /* quarter steps throughout (continuation's intermediate targets) */
     int64_t max_iter, it, nfull;
     double Lfull;
+    double best_res;       /* smallest full-step residual so far */
+    int stall;             /* full-step iterations since best_res last halved */
 } shot_t;
 
-enum { SHOT_RUN = 1, SHOT_CONVERGED = 2, SHOT_FAILED = 3 };
+/* SHOT_REJECTED: not converged yet, but so close that its end is known to be unacceptable
+   (past a conjugate point, or at least log_radius long). */
+enum { SHOT_RUN = 1, SHOT_CONVERGED = 2, SHOT_FAILED = 3, SHOT_REJECTED = 4 };
 
 static void shot_init(shot_t *S, const rd2oc_geo_t *s, const double *x, const double *nx,
                       const double *y, const double *v, double tol, double switch_tol,
@@ -472,6 +493,8 @@ static void shot_init(shot_t *S, const rd2oc_geo_t *s, const double *x, const do
     S->nfull = 0;
     S->Lfull = 0.0;
     S->m1 = 0.0;
+    S->best_res = INFINITY;
+    S->stall = 0;
 }
 
 /* The integration the shot needs next: initial state (x, v, m = 0, m' = 1), |v|^2, steps. */
@@ -507,6 +530,14 @@ static int shot_update(const rd2oc_geo_t *s, shot_t *S, const double *st)
     double res = sqrt(dot3(r, r));
     if (full && res <= S->tol) return SHOT_CONVERGED;
     if (S->it >= S->max_iter || !(fabs(S->m1) > 1e-300)) return SHOT_FAILED;
+    if (full && !S->coarse_only) {
+        if (res < 0.5 * S->best_res) {
+            S->best_res = res;
+            S->stall = 0;
+        } else if (++S->stall >= STALL_ITER) {
+            return SHOT_FAILED;
+        }
+    }
     /* end frame: T along the geodesic, N = n(Exp(v)) x T */
     double p = sqrt(dot3(st + 3, st + 3));
     double T[3] = {st[3] / p, st[4] / p, st[5] / p};
@@ -521,6 +552,13 @@ static int shot_update(const rd2oc_geo_t *s, shot_t *S, const double *st)
     double lim = 1.0;
     if (fabs(db) > TRUST_ANGLE * L) lim = TRUST_ANGLE * L / fabs(db);
     if (fabs(da) > 0.5 * L && 0.5 * L / fabs(da) < lim) lim = 0.5 * L / fabs(da);
+    if (!S->coarse_only && lim == 1.0 && res <= S->switch_tol) {
+        /* Newton's end is within about |d| of v (plus the quarter-step error while coarse) */
+        if (S->m1 <= -REJECT_M1) return SHOT_REJECTED;
+        if (fabs(S->m1) >= REJECT_M1_LENGTH &&
+            L - 10.0 * sqrt(da * da + db * db) >= (1.0 + REJECT_LENGTH_REL) * s->log_radius)
+            return SHOT_REJECTED;
+    }
     double e[3] = {S->v[0] / L, S->v[1] / L, S->v[2] / L}, ep[3];
     cross3(S->nx, e, ep);
     for (int k = 0; k < 3; ++k) S->v[k] += lim * (da * e[k] + db * ep[k]);
@@ -536,6 +574,7 @@ static int shot_update(const rd2oc_geo_t *s, shot_t *S, const double *st)
     return SHOT_RUN;
 }
 
+/* Runs a shot to its end; returns SHOT_CONVERGED, SHOT_FAILED or SHOT_REJECTED. */
 static int shoot_scalar(const rd2oc_geo_t *s, shot_t *S)
 {
     for (;;) {
@@ -544,7 +583,7 @@ static int shoot_scalar(const rd2oc_geo_t *s, shot_t *S)
         integrate_one(s, MODE_M, vv, st, n);
         settle(s, MODE_M, st);
         int r = shot_update(s, S, st);
-        if (r != SHOT_RUN) return r == SHOT_CONVERGED;
+        if (r != SHOT_RUN) return r;
     }
 }
 
@@ -600,13 +639,14 @@ static int continuation(const rd2oc_geo_t *s, const double *x, const double *nx,
             shot_t S;
             if (last) shot_init(&S, s, x, nx, t, v, s->tol_rel * chord + s->tol_abs, s->switch_rel * chord, s->max_iter, 0);
             else shot_init(&S, s, x, nx, t, v, 1e-6 * ct, 0.0, CONT_ITER, 1);
-            int conv = shoot_scalar(s, &S);
+            int r = shoot_scalar(s, &S);
+            int conv = r == SHOT_CONVERGED;
             *iters += S.it;
             memcpy(v, S.v, sizeof S.v);
             *m1 = S.m1;
             /* a converged shot past a conjugate point or log_radius: the targets have left the
                ball where Log is unique, and y (further along) most likely too */
-            if (conv && !(S.m1 > 0.0 && S.L < s->log_radius)) return 0;
+            if (r == SHOT_REJECTED || (conv && !(S.m1 > 0.0 && S.L < s->log_radius))) return 0;
             ok = conv;
         }
         if (ok) {
@@ -620,6 +660,37 @@ static int continuation(const rd2oc_geo_t *s, const double *x, const double *nx,
         }
     }
     return lam == 1.0;
+}
+
+/* A lower bound of the distance from x to y on the surface, which lies outside the open ball
+   of radius r = the smallest semi-axis around the centre (each bound is checked in the tests):
+   - the shortest path from x to y outside that ball: the chord if it misses the ball, else
+     the two tangent segments and the arc between them;
+   - r times the angle between x / axes and y / axes: the linear map x -> r x / axes takes
+     the surface onto the sphere of radius r and shortens every curve. */
+static double lower_bound(const rd2oc_geo_t *s, const double *x, const double *y)
+{
+    const double *A = s->A;
+    double amax = A[0] > A[1] ? A[0] : A[1];
+    if (A[2] > amax) amax = A[2];
+    double r = 1.0 / sqrt(amax);
+    double c[3], u[3], w[3];
+    cross3(x, y, c);
+    double phi = atan2(sqrt(dot3(c, c)), dot3(x, y));
+    double rx = sqrt(dot3(x, x)), ry = sqrt(dot3(y, y));
+    double ax = rx > r ? acos(r / rx) : 0.0, ay = ry > r ? acos(r / ry) : 0.0;
+    double d[3] = {y[0] - x[0], y[1] - x[1], y[2] - x[2]};
+    double wrap = sqrt(dot3(d, d));
+    if (phi > ax + ay)
+        wrap = sqrt(fmax(rx * rx - r * r, 0.0)) + sqrt(fmax(ry * ry - r * r, 0.0)) + r * (phi - ax - ay);
+    for (int k = 0; k < 3; ++k) {
+        double sa = sqrt(A[k]);
+        u[k] = x[k] * sa;
+        w[k] = y[k] * sa;
+    }
+    cross3(u, w, c);
+    double scaled = r * atan2(sqrt(dot3(c, c)), dot3(u, w));
+    return wrap > scaled ? wrap : scaled;
 }
 
 /* Per pair: set up the shot from the chord, or decide at once (returns a LOG_* status then,
@@ -636,18 +707,20 @@ static int log_begin(const rd2oc_geo_t *s, const double *x, const double *y, sho
     double gx = sqrt(dot3(nx, nx));
     for (int k = 0; k < 3; ++k) nx[k] /= gx;
     if (!chord_guess(s, x, nx, gx, y, v)) return LOG_DEGENERATE;
+    if (lower_bound(s, x, y) >= (1.0 + FAR_REL) * s->log_radius) return LOG_FAR;
     shot_init(S, s, x, nx, y, v, s->tol_rel * chord + s->tol_abs, s->switch_rel * chord, s->max_iter, 0);
     return -1;
 }
 
-/* Per pair, after the shot from the chord: accept, or fall back to continuation. */
-static int log_end(const rd2oc_geo_t *s, shot_t *S, int converged, double *v, double *m1, int64_t *iters)
+/* Per pair, after the shot from the chord (r: its SHOT_* end): accept, or fall back to
+   continuation. */
+static int log_end(const rd2oc_geo_t *s, shot_t *S, int r, double *v, double *m1, int64_t *iters)
 {
     *iters = S->it;
     memcpy(v, S->v, sizeof S->v);
     *m1 = S->m1;
-    if (converged && S->m1 > 0.0 && S->L < s->log_radius) return LOG_OK;
-    int status = !converged ? LOG_NO_CONVERGENCE : !(S->m1 > 0.0) ? LOG_NOT_MINIMIZING : LOG_TOO_LONG;
+    if (r == SHOT_CONVERGED && S->m1 > 0.0 && S->L < s->log_radius) return LOG_OK;
+    int status = r == SHOT_FAILED ? LOG_NO_CONVERGENCE : !(S->m1 > 0.0) ? LOG_NOT_MINIMIZING : LOG_TOO_LONG;
     const double *x = S->x, *y = S->y;
     double d[3] = {y[0] - x[0], y[1] - x[1], y[2] - x[2]};
     double gx = sqrt(s->A[0] * s->A[0] * x[0] * x[0] + s->A[1] * s->A[1] * x[1] * x[1] + s->A[2] * s->A[2] * x[2] * x[2]);
@@ -664,6 +737,12 @@ static int log_end(const rd2oc_geo_t *s, shot_t *S, int converged, double *v, do
 
 /* Number of integration steps for a geodesic of length L (for tests and benchmarks). */
 RD2OC_EXPORT int64_t rd2oc_geo_steps(const rd2oc_geo_t *s, double L) { return n_steps(s, L); }
+
+/* out[i] = the lower bound of dist(x[i], y[i]) that LOG_FAR uses (for messages and tests). */
+RD2OC_EXPORT void rd2oc_geo_lower_bound(const rd2oc_geo_t *s, int64_t n, const double *x, const double *y, double *out)
+{
+    for (int64_t i = 0; i < n; ++i) out[i] = lower_bound(s, x + 3 * i, y + 3 * i);
+}
 
 /* y[i] = Exp_x[i](v[i]); vel[i] (nullable) = velocity at t = 1. Arrays (n, 3). */
 RD2OC_EXPORT void rd2oc_geo_exp(const rd2oc_geo_t *s, int64_t n, const double *x, const double *v,
@@ -744,7 +823,7 @@ RD2OC_EXPORT int64_t rd2oc_geo_log(const rd2oc_geo_t *s, int64_t n, const double
             }
             int64_t i = item[l], its;
             double m;
-            int code = log_end(s, &S[l], r == SHOT_CONVERGED, v + 3 * i, &m, &its);
+            int code = log_end(s, &S[l], r, v + 3 * i, &m, &its);
             status[i] = code;
             if (iters) iters[i] = (int32_t)its;
             if (m1) m1[i] = m;

@@ -23,6 +23,7 @@ LOG_DEGENERATE = 2
 LOG_NO_CONVERGENCE = 3
 LOG_NOT_MINIMIZING = 4
 LOG_TOO_LONG = 5
+LOG_FAR = 6  # a lower bound of the distance (:func:`lower_bound`) is already >= log_radius
 
 
 class GeoParams(ctypes.Structure):
@@ -79,6 +80,7 @@ def _load() -> ctypes.CDLL:
         "rd2oc_geo_exp_transport": ([P, n, d, d, d, d, d], None),
         "rd2oc_geo_exp_jacobi": ([P, n, d, d, d, d, d], None),
         "rd2oc_geo_log": ([P, n, d, d, d, i, i, d], ctypes.c_int64),
+        "rd2oc_geo_lower_bound": ([P, n, d, d, d], None),
     }
     for name, (args, res) in signatures.items():
         fn = getattr(lib, name)
@@ -93,6 +95,7 @@ _exp = _lib.rd2oc_geo_exp
 _exp_transport = _lib.rd2oc_geo_exp_transport
 _exp_jacobi = _lib.rd2oc_geo_exp_jacobi
 _log = _lib.rd2oc_geo_log
+_lower_bound = _lib.rd2oc_geo_lower_bound
 
 
 def _d(a: np.ndarray):
@@ -175,6 +178,21 @@ def exp_jacobi(p: GeoParams, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, 
     if len(x):
         _exp_jacobi(p, len(x), _d(x), _d(v), _d(y), _d(vel), _d(m1))
     return y, vel, m1
+
+
+def lower_bound(p: GeoParams, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The lower bound of ``dist(x, y)`` behind ``LOG_FAR``, shape ``(N,)``.
+
+    The larger of: the shortest path from ``x`` to ``y`` outside the open
+    ball of radius ``s_min`` (the smallest semi-axis) around the centre, which
+    the surface never enters; and ``s_min`` times the angle between
+    ``x / axes`` and ``y / axes`` (``x -> s_min x / axes`` maps the surface
+    onto that sphere and shortens every curve).
+    """
+    out = np.empty(len(x))
+    if len(x):
+        _lower_bound(p, len(x), _d(x), _d(y), _d(out))
+    return out
 
 
 def log(p: GeoParams, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

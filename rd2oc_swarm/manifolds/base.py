@@ -20,6 +20,7 @@ which receive float64 arrays already broadcast to a common shape.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -35,13 +36,47 @@ POINT_ATOL = 1e-8
 TANGENT_ATOL = 1e-8
 
 
+_F64 = np.dtype(np.float64)
+
+
+def _finite_float_array(value: object, name: str) -> np.ndarray:
+    """:func:`~rd2oc_swarm._arrays.as_float_array`, cheaper where the input is valid.
+
+    A float64 ndarray is taken as it is, anything else goes through
+    ``np.asarray`` once; ``as_float_array`` runs only to raise its message
+    (conversion failed, or NaN or infinity somewhere).
+    """
+    if type(value) is not np.ndarray or value.dtype != _F64:
+        try:
+            value = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            return as_float_array(value, name)
+    if value.ndim == 1 and value.shape[0] <= 8:  # one point: Python floats beat a ufunc call
+        finite = all(map(math.isfinite, value.tolist()))
+    else:
+        finite = bool(np.isfinite(value).all())
+    return value if finite else as_float_array(value, name)
+
+
 def _check_broadcast(*named: tuple[str, np.ndarray]) -> None:
     """Raise :class:`ShapeError` naming the arguments if their shapes do not broadcast."""
+    shapes = [np.shape(a) for _, a in named]
+    if shapes.count(shapes[0]) == len(shapes):
+        return
     try:
-        np.broadcast_shapes(*(np.shape(a) for _, a in named))
+        np.broadcast_shapes(*shapes)
     except ValueError:
         shapes = ", ".join(f"{n} {np.shape(a)}" for n, a in named)
         raise ShapeError(f"{', '.join(n for n, _ in named)}: shapes do not broadcast together: {shapes}") from None
+
+
+def _broadcast(*arrays: object) -> tuple[np.ndarray, ...]:
+    """float64 arrays broadcast to one shape (the inputs themselves when they already agree)."""
+    out = [a if type(a) is np.ndarray and a.dtype == _F64 else np.asarray(a, float) for a in arrays]
+    shapes = [a.shape for a in out]
+    if shapes.count(shapes[0]) == len(shapes):
+        return tuple(out)
+    return tuple(np.broadcast_arrays(*out))
 
 
 class Manifold(ABC):
@@ -78,9 +113,12 @@ class Manifold(ABC):
         ------
         ShapeError, NonFiniteError, PointNotOnManifoldError
         """
-        arr = check_last_axis(as_float_array(x, name), self.ambient_dim, name)
+        arr = _finite_float_array(x, name)
+        if arr.ndim == 0 or arr.shape[-1] != self.ambient_dim:
+            check_last_axis(arr, self.ambient_dim, name)  # raises
         off = self._distance_off(arr)
-        if np.any(off > atol):
+        # "not <=" so that a NaN distance (a point so large that its square overflows) fails
+        if (not float(off) <= atol) if arr.ndim == 1 else not (off <= atol).all():
             idx = np.unravel_index(int(np.argmax(off)), off.shape) if off.ndim else ()
             raise PointNotOnManifoldError(
                 f"{name}: point is off {self!r} by {float(np.max(off)):.3g} "
@@ -102,15 +140,18 @@ class Manifold(ABC):
         ------
         ShapeError, NonFiniteError, NotTangentError
         """
-        arr = check_last_axis(as_float_array(w, name), self.ambient_dim, name)
-        normal = self._normal_component(x, arr)
-        scale = np.maximum(1.0, np.linalg.norm(arr, axis=-1))
-        rel = np.abs(normal) / scale
-        if np.any(rel > atol):
-            raise NotTangentError(
-                f"{name}: vector is not tangent to {self!r} at its base point: normal "
-                f"component {float(np.max(rel)):.3g} relative to max(1, |{name}|) (tolerance {atol:g})"
-            )
+        arr = _finite_float_array(w, name)
+        if arr.ndim == 0 or arr.shape[-1] != self.ambient_dim:
+            check_last_axis(arr, self.ambient_dim, name)  # raises
+        normal = self._normal_component(np.asarray(x), arr)
+        # |normal| <= atol passes whatever |w| is, since max(1, |w|) >= 1: most calls stop here.
+        if (abs(float(normal)) > atol) if np.ndim(normal) == 0 else (np.abs(normal) > atol).any():
+            rel = np.abs(normal) / np.maximum(1.0, np.linalg.norm(arr, axis=-1))
+            if (rel > atol).any():
+                raise NotTangentError(
+                    f"{name}: vector is not tangent to {self!r} at its base point: normal "
+                    f"component {float(np.max(rel)):.3g} relative to max(1, |{name}|) (tolerance {atol:g})"
+                )
         return arr
 
     # -------------------------------------------------------------- public API
@@ -162,7 +203,7 @@ class Manifold(ABC):
         if check:
             x = self.check_point(x, "x")
             w = check_last_axis(as_float_array(w, "w"), self.ambient_dim, "w")
-        x, w = np.broadcast_arrays(np.asarray(x, float), np.asarray(w, float))
+        x, w = _broadcast(x, w)
         return self._to_tangent(x, w)
 
     def tangent_basis(self, x: object, check: bool = True) -> np.ndarray:
@@ -307,7 +348,7 @@ class Manifold(ABC):
         x, y = self._two_points(x, y, check)
         if check:
             w = self.check_tangent(x, w, "w")
-        x, y, w = np.broadcast_arrays(x, y, np.asarray(w, float))
+        x, y, w = _broadcast(x, y, w)
         return self._transport_along(x, self._log(x, y), w)
 
     def transport_along(self, x: object, v: object, w: object, check: bool = True) -> np.ndarray:
@@ -389,22 +430,24 @@ class Manifold(ABC):
             x = self.check_point(x, "x")
             y = self.check_point(y, "y")
             _check_broadcast(("x", x), ("y", y))
-        return tuple(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)))  # type: ignore[return-value]
+        return _broadcast(x, y)  # type: ignore[return-value]
 
     def _points_and_vectors(self, x: object, v: object, name: str, check: bool) -> tuple[np.ndarray, np.ndarray]:
         if check:
             x = self.check_point(x, "x")
-            _check_broadcast(("x", x), (name, np.asarray(v)))
+            v = np.asarray(v)
+            _check_broadcast(("x", x), (name, v))
             v = self.check_tangent(x, v, name)
-        return tuple(np.broadcast_arrays(np.asarray(x, float), np.asarray(v, float)))  # type: ignore[return-value]
+        return _broadcast(x, v)  # type: ignore[return-value]
 
     def _point_and_two_vectors(self, x: object, v: object, w: object, check: bool):
         if check:
             x = self.check_point(x, "x")
-            _check_broadcast(("x", x), ("v", np.asarray(v)), ("w", np.asarray(w)))
+            v, w = np.asarray(v), np.asarray(w)
+            _check_broadcast(("x", x), ("v", v), ("w", w))
             v = self.check_tangent(x, v, "v")
             w = self.check_tangent(x, w, "w")
-        return tuple(np.broadcast_arrays(np.asarray(x, float), np.asarray(v, float), np.asarray(w, float)))
+        return _broadcast(x, v, w)
 
     # --------------------------------------------- what a manifold implements
     @abstractmethod
@@ -435,17 +478,31 @@ class Manifold(ABC):
     def _log(self, x: np.ndarray, y: np.ndarray) -> np.ndarray: ...
 
     def _log_or_nan(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """``_log`` with NaN rows where it cannot solve; override with a batched version."""
+        """``_log`` with NaN rows where it cannot solve; override with a batched version.
+
+        This generic one halves a batch that raises until the failing pairs
+        are alone: ``O(failures * log(size))`` calls of ``_log``.
+        """
         try:
             return self._log(x, y)
         except LogUnavailableError:
-            out = np.empty(x.shape)
-            for idx in np.ndindex(x.shape[:-1]):
+            pass
+        n = x.shape[-1]
+        xf, yf = x.reshape(-1, n), y.reshape(-1, n)
+        out = np.full(xf.shape, np.nan)
+        stack = [(0, xf.shape[0], False)]  # (start, stop, worth trying as one batch)
+        while stack:
+            lo, hi, whole = stack.pop()
+            if whole:
                 try:
-                    out[idx] = self._log(x[idx], y[idx])
+                    out[lo:hi] = self._log(xf[lo:hi], yf[lo:hi])
+                    continue
                 except LogUnavailableError:
-                    out[idx] = np.nan
-            return out
+                    pass
+            if hi - lo > 1:
+                mid = (lo + hi) // 2
+                stack.extend(((mid, hi, True), (lo, mid, True)))
+        return out.reshape(x.shape)
 
     def _dist(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return np.linalg.norm(self._log(x, y), axis=-1)

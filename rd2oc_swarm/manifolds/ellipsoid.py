@@ -47,6 +47,8 @@ _LOG_REASONS = {
     "(reduced length <= 0), so it is not minimizing",
     _kernel.LOG_TOO_LONG: "the geodesic found has length {length:.6g}, not below log_radius = {radius:.6g} "
     "(y is most likely farther than log_radius)",
+    _kernel.LOG_FAR: "the distance is at least {bound:.6g} (a lower bound from the inscribed sphere), "
+    "already not below log_radius = {radius:.6g}",
 }
 
 
@@ -93,9 +95,13 @@ class Ellipsoid(Manifold):
     and ``|v| < log_radius``; inside that radius the geodesic is then the
     unique minimizing one. Otherwise it raises
     :class:`~rd2oc_swarm.errors.LogUnavailableError`, saying why: the chord
-    ``|y - x|`` (a lower bound of the distance) is at least ``log_radius``
-    (then no shooting is tried), the chord is normal to the surface, no
-    convergence, past a conjugate point, or longer than ``log_radius``.
+    ``|y - x|`` or a sharper lower bound of the distance (from the inscribed
+    sphere of radius ``min(a, b, c)``, see ``_kernel.lower_bound``) is
+    already at least ``log_radius`` (then no shooting is tried), the chord is
+    normal to the surface, no convergence, past a conjugate point, or longer
+    than ``log_radius``. Pairs that fail stop early: Newton gives up when it
+    stops reducing its residual, or when it is close enough to convergence
+    that the end is known to be unacceptable.
     """
 
     dim = 2
@@ -114,6 +120,8 @@ class Ellipsoid(Manifold):
         self.axes.flags.writeable = False
         self._A = 1.0 / self.axes**2
         self._A2 = self._A**2
+        self._A_floats = tuple(float(t) for t in self._A)
+        self._A2_floats = tuple(float(t) for t in self._A2)
         self._detA = float(np.prod(self._A))
         s0, s1, s2 = sorted(axes, reverse=True)
         self._scale = s0
@@ -138,9 +146,18 @@ class Ellipsoid(Manifold):
 
     # ------------------------------------------------------------ pointwise
     # Written with matmuls against the axis vectors: for the small arrays of a
-    # single agent, numpy's call overhead is most of the cost.
+    # single agent, numpy's call overhead is most of the cost. The checks of a
+    # single point (shape (3,), what validation sees most) use Python floats.
     def _distance_off(self, x: np.ndarray) -> np.ndarray:
         """First-order distance ``|x^T A x - 1| / (2 |A x|)`` (huge at the centre)."""
+        if x.shape == (3,):
+            x0, x1, x2 = x.tolist()
+            A0, A1, A2 = self._A_floats
+            B0, B1, B2 = self._A2_floats
+            q0, q1, q2 = x0 * x0, x1 * x1, x2 * x2
+            f = q0 * A0 + q1 * A1 + q2 * A2 - 1.0
+            g = q0 * B0 + q1 * B1 + q2 * B2
+            return np.float64(abs(f) / (2.0 * math.sqrt(max(g, 1e-300))))
         xx = x * x
         return np.abs(xx @ self._A - 1.0) / (2.0 * np.sqrt(np.maximum(xx @ self._A2, 1e-300)))
 
@@ -149,6 +166,12 @@ class Ellipsoid(Manifold):
         return g / np.sqrt((x * x) @ self._A2)[..., None]
 
     def _normal_component(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+        if x.shape == (3,) and w.shape == (3,):
+            x0, x1, x2 = x.tolist()
+            w0, w1, w2 = w.tolist()
+            A0, A1, A2 = self._A_floats
+            B0, B1, B2 = self._A2_floats
+            return np.float64((x0 * w0 * A0 + x1 * w1 * A1 + x2 * w2 * A2) / math.sqrt(x0 * x0 * B0 + x1 * x1 * B1 + x2 * x2 * B2))
         return ((x * w) @ self._A) / np.sqrt((x * x) @ self._A2)
 
     def _to_tangent(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -248,10 +271,12 @@ class Ellipsoid(Manifold):
         failed = np.flatnonzero(status)
         i = int(failed[0])
         idx = tuple(int(j) for j in np.unravel_index(i, shape)) if shape else ()
-        reason = _LOG_REASONS[int(status[i])].format(
+        code = int(status[i])
+        reason = _LOG_REASONS[code].format(
             chord=float(np.linalg.norm(y[i] - x[i])),
             length=float(np.linalg.norm(v[i])),
             radius=self.log_radius,
+            bound=float(_kernel.lower_bound(self._params, x[i : i + 1], y[i : i + 1])[0]) if code == _kernel.LOG_FAR else 0.0,
         )
         more = f" ({failed.size} of {status.size} pairs failed)" if failed.size > 1 else ""
         return LogUnavailableError(f"y: no exact log on {self!r} at index {idx}: {reason}{more}")

@@ -521,7 +521,7 @@ def test_incoming_refuses_a_delta_for_another_target():
         a.incoming([b.outgoing()])
 
 
-def test_deltas_with_version_entries_survive_the_wire():
+def test_deltas_and_their_held_versions_survive_the_wire():
     msgpack = pytest.importorskip("msgpack")
     from rd2oc_swarm.coverage.ledger import LedgerDelta
 
@@ -539,6 +539,154 @@ def test_deltas_with_version_entries_survive_the_wire():
         a.incoming([wire(db)])
         b.incoming([wire(da)])
         np.testing.assert_array_equal(a.belief, b.belief)
-    # b's delta names a's row (what b holds of a) without resending a's entries
-    d = b.outgoing()
-    assert 0 in d.agents and d.agents[0].n_entries == 0 and d.agents[0].complete == 4
+    # b's delta tells what b holds of a (its held versions) without resending a's entries
+    d = wire(b.outgoing())
+    assert 0 not in d.agents and d.held[0] == 4 and d.origin == 1
+
+
+# ------------------------------------------------------- the controller's caches
+walks = st.fixed_dictionaries(
+    {
+        "seed": st.integers(0, 2**32 - 1),
+        "name": st.sampled_from(["euclidean", "sphere", "ellipsoid"]),
+        "n": st.integers(30, 300),
+        "per_sample": st.sampled_from([1 / 3, 1.0, 4.0]),  # alpha in units of one sample's weight
+        "weights": st.sampled_from(["uniform", "random"]),
+    }
+)
+
+
+def assert_same_plan(res, want_indices, want_pi, alpha):
+    assert_same_selection((res.indices, res.pi), (want_indices, want_pi), alpha)
+
+
+@settings(max_examples=20, deadline=None)
+@given(walk=walks, toggling=st.booleans())
+def test_controller_equals_uncached_selections_along_random_moves(walk, toggling):
+    """Whatever the controller reuses (Stage B's listing at the next point, Stage A's re-keying of
+    it, the exact results at a point, the carried bounds, on and off), every step selects what the
+    uncached selection selects on the same belief, also when neighbours' consumption arrives in
+    between; and u follows eta_lin = sum pi eta / sum pi exactly."""
+    if toggling:  # the carried bounds come on and go off every few calls
+        saved = rd2oc._DistanceCache.HARD, rd2oc._DistanceCache.CALM
+        rd2oc._DistanceCache.HARD, rd2oc._DistanceCache.CALM = 2, 2
+        try:
+            _walk(walk)
+        finally:
+            rd2oc._DistanceCache.HARD, rd2oc._DistanceCache.CALM = saved
+    else:
+        _walk(walk)
+
+
+def _walk(walk):
+    m = MANIFOLDS[walk["name"]]()
+    rng = np.random.default_rng(walk["seed"])
+    n = walk["n"]
+    weights = np.full(n, 1.0 / n) if walk["weights"] == "uniform" else rng.random(n) + 0.05
+    target = SimpleNamespace(samples=m.random_uniform(n, rng), weights=weights / weights.sum())
+    alpha = walk["per_sample"] / n
+    capacity = 10**6
+    ctl = AgentController(0, m, target, alpha, 0.1, 5, 20.0, capacity)
+    other = AgentController(1, m, target, alpha, 0.1, 5, 20.0, capacity)
+    x = target.samples[0].copy()
+    y = target.samples[n // 2].copy()
+    step = 0.3 * min(m.log_radius, 2.0) / np.sqrt(n)
+    active = False  # the last plan was not a braking one
+    for _ in range(30):
+        move = rng.random()
+        if move < 0.1:  # a jump
+            x = m.random_uniform(1, rng)[0]
+        elif move < 0.9:  # a short move
+            w = m.to_tangent(x, rng.standard_normal(m.ambient_dim))
+            x = m.exp(x, step * rng.random() * w / max(np.linalg.norm(w), 1e-300))
+        # else: stay at the same point
+        belief = ctl.belief
+        want = stage_b(m, x, target.samples, belief, alpha)
+        taken = ctl.consume(x)
+        np.testing.assert_allclose(taken, want[1].sum() if active else 0.0, rtol=1e-12)
+        if rng.random() < 0.5:  # a neighbour's consumption arrives between the stages
+            other.plan(y, np.zeros(m.ambient_dim))
+            other.consume(y)
+            ctl.incoming([other.outgoing()])
+        belief = ctl.belief
+        v = m.to_tangent(x, rng.standard_normal(m.ambient_dim))
+        res = ctl.plan(x, v)
+        active = not res.braking
+        if active:
+            assert_same_plan(res, *select_local_mass(m, x, target.samples, belief, alpha), alpha)
+            np.testing.assert_array_equal(res.eta_lin, res.pi @ res.eta / res.pi.sum())
+            k_p, k_v = ctl.lqr.first_gain_scalars
+            np.testing.assert_array_equal(res.u, k_p * res.eta_lin - k_v * v)
+            assert res.rho_max == float(np.sqrt(np.max(np.einsum("ij,ij->i", res.eta, res.eta))))
+
+
+@pytest.mark.parametrize("name", ["sphere", "ellipsoid"])
+def test_hard_searches_turn_the_carried_bounds_on_and_off(name, monkeypatch):
+    """A large mass budget on a ring of remaining mass makes many exact distances: the bound
+    entries come on, the selections stay exact (brute force), and they go off once it is easy."""
+    monkeypatch.setattr(rd2oc._DistanceCache, "CALM", 4)
+    m = MANIFOLDS[name]()
+    rng = np.random.default_rng(3)
+    target = make_target(m, 400, rng)
+    alpha = 12.0 / 400
+    ctl = AgentController(0, m, target, alpha, 0.1, 10, 50.0, 30)
+    x, v = target.samples[0].copy(), np.zeros(3)
+    seen = []
+    for k in range(30):
+        belief = ctl.belief
+        res = ctl.plan(x, v)
+        if k % 5 == 0:
+            want = reference_selection(m, x, target.samples, belief, alpha, True)
+            assert_same_selection((res.indices, res.pi), want, alpha)
+        x, v = update(m, x, v, res.u, 0.1)
+        want_b = stage_b(m, x, target.samples, belief, alpha)
+        taken = ctl.consume(x)
+        np.testing.assert_allclose(taken, want_b[1].sum(), rtol=1e-12)
+        seen.append(ctl._cache.tracking)
+    assert any(seen)
+    # Easy searches from here on (a tiny budget at the same point): the entries are dropped.
+    easy = AgentController(0, m, target, 1e-6, 0.1, 10, 50.0, 30)
+    easy._cache = ctl._cache
+    for _ in range(2 * rd2oc._DistanceCache.CALM):
+        easy.consume(x)
+        easy.plan(x, np.zeros(3))
+    assert not easy._cache.tracking and easy._cache.m == 0
+
+
+def test_outgoing_carries_its_versions_in_held_and_no_version_only_entries():
+    m = Sphere(1.0)
+    rng = np.random.default_rng(14)
+    target = make_target(m, 60, rng)
+    ctls = [AgentController(i, m, target, 0.02, 0.1, 5, 1.0, 20) for i in range(3)]
+    x = target.samples[[0, 20, 40]]
+    heard: list = [[], [], []]
+    for _ in range(4):
+        for i, c in enumerate(ctls):
+            c.incoming(heard[i])
+            c.consume(x[i])
+            c.plan(x[i], np.zeros(3))
+        out = [c.outgoing() for c in ctls]
+        for i, d in enumerate(out):
+            assert dict(d.held) == ctls[i].ledger.versions() and d.origin == i
+            assert all(a.n_entries > 0 for a in d.agents.values())
+        heard = [[out[j] for j in range(3) if j != i] for i in range(3)]
+    for c in ctls[1:]:
+        c.incoming([d for j, d in enumerate(out) if j != c.agent_id])
+    ctls[0].incoming(out[1:])
+    assert len({c.belief.tobytes() for c in ctls}) == 1
+
+
+def test_incoming_merges_nothing_when_a_delta_fails_validation():
+    from rd2oc_swarm.coverage.ledger import AgentDelta, LedgerDelta
+
+    m = Sphere(1.0)
+    rng = np.random.default_rng(2)
+    target = make_target(m, 10, rng)
+    a, b = (AgentController(i, m, target, 0.1, 0.1, 5, 1.0, 5) for i in range(2))
+    b.plan(target.samples[0], np.zeros(3))
+    b.consume(target.samples[0])
+    bad = LedgerDelta(10, {2: AgentDelta(1, 0, 1, np.array([3]), np.array([np.nan]), np.array([1]))})
+    before = a.belief
+    with pytest.raises(ProtocolError, match="not finite"):
+        a.incoming([b.outgoing(), bad])
+    np.testing.assert_array_equal(a.belief, before)

@@ -582,3 +582,160 @@ def test_the_ledger_imports_neither_scipy_nor_pot():
     code = "import sys, rd2oc_swarm.coverage; print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'ot'}))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# ------------------------------------------------------------ fast paths
+def random_deltas(data, ledgers):
+    """Deltas as the swarm makes them: full, since a neighbour's versions, for several
+    neighbours, for none, some through the wire, some twice."""
+    out = []
+    for _ in range(data.draw(st.integers(0, 8), label="n_deltas")):
+        i = data.draw(st.integers(0, len(ledgers) - 1))
+        mode = data.draw(st.sampled_from(["all", "versions", "for_nb", "for_empty", "again"]))
+        if mode == "again" and out:
+            out.append(out[data.draw(st.integers(0, len(out) - 1))])
+            continue
+        if mode == "versions":
+            d = ledgers[i].delta(ledgers[data.draw(st.integers(0, len(ledgers) - 1))].versions())
+        elif mode == "for_nb":
+            nbs = data.draw(st.lists(st.integers(0, len(ledgers) - 1), min_size=1, max_size=3))
+            d = ledgers[i].delta_for([ledgers[k].versions() for k in nbs])
+        elif mode == "for_empty":
+            d = ledgers[i].delta_for([])
+        else:
+            d = ledgers[i].delta(None)
+        out.append(wire_round_trip(d) if data.draw(st.booleans()) else d)
+    return out
+
+
+@SETTINGS
+@given(data=st.data(), small=st.sampled_from([0, 10**9]))
+def test_merge_many_equals_merging_one_by_one(data, small):
+    """Both ways of applying entries (numpy for many, Python for few) and the batch's
+    shortcuts give the ledger that merging each delta in turn gives."""
+    import rd2oc_swarm.coverage.ledger as ledger_module
+
+    ledgers, central, _ = setup(data, max_agents=4, max_n=10)
+    random_history(data, ledgers, central, steps=(0, 30))
+    deltas = random_deltas(data, ledgers)
+    base = copy.deepcopy(ledgers[data.draw(st.integers(0, len(ledgers) - 1))])
+    one_by_one = copy.deepcopy(base)
+    grown_each = sum(one_by_one.merge(d) for d in deltas)
+    saved = ledger_module.SMALL_MERGE
+    ledger_module.SMALL_MERGE = small
+    try:
+        batch = copy.deepcopy(base)
+        grown = batch.merge_many(deltas)
+    finally:
+        ledger_module.SMALL_MERGE = saved
+    assert state(batch) == state(one_by_one)
+    assert batch.belief().tobytes() == one_by_one.belief().tobytes()
+    assert grown <= grown_each
+    # Distinct entries that grew: the consumption that was new to the base ledger.
+    new_cells = sum(int(np.count_nonzero(batch.consumed(q) > base.consumed(q))) for q in batch.known_agents)
+    assert grown == new_cells
+
+
+@SETTINGS
+@given(data=st.data())
+def test_delta_for_heard_equals_delta_for_the_senders_versions(data):
+    ledgers, central, _ = setup(data)
+    random_history(data, ledgers, central, steps=(0, 30))
+    sender = data.draw(st.integers(0, len(ledgers) - 1))
+    heard = [ledgers[k].delta_for([]) if data.draw(st.booleans()) else ledgers[k].delta(None)
+             for k in data.draw(st.lists(st.integers(0, len(ledgers) - 1), max_size=4), label="heard")]
+    a, b = copy.deepcopy(ledgers[sender]), copy.deepcopy(ledgers[sender])
+    da = a.delta_for_heard(heard)
+    db = b.delta_for([d.sender_versions for d in heard])
+    assert da.to_wire() == db.to_wire()
+    assert a.delta_for([]).to_wire() == b.delta_for([]).to_wire()  # both remembered the same versions
+
+
+@SETTINGS
+@given(data=st.data())
+def test_delta_holds_exactly_the_entries_newer_than_since(data):
+    ledgers, central, _ = setup(data)
+    random_history(data, ledgers, central, steps=(0, 30))
+    ledger = ledgers[data.draw(st.integers(0, len(ledgers) - 1))]
+    since = {q: data.draw(st.integers(0, 6)) for q in ledger.known_agents if data.draw(st.booleans())}
+    d = ledger.delta(since)
+    for q in ledger.known_agents:
+        s = since.get(q, 0)
+        stamps = ledger.stamps(q)
+        want = np.flatnonzero(stamps > s)
+        if q not in d.agents:
+            assert want.size == 0
+            continue
+        a = d.agents[q]
+        assert (a.since, a.complete) == (s, ledger.versions()[q]) and a.version >= a.complete
+        np.testing.assert_array_equal(a.indices, want)
+        np.testing.assert_array_equal(a.values, ledger.consumed(q)[want])
+        np.testing.assert_array_equal(a.stamps, stamps[want])
+        assert not a.indices.flags.writeable and not a.values.flags.writeable
+    assert dict(d.held) == ledger.versions() and d.origin == ledger.owner
+
+
+def test_merge_skips_an_agent_whose_version_is_held_and_entries_that_carry_nothing():
+    from rd2oc_swarm.coverage import AgentDelta
+
+    beta0 = np.full(4, 0.25)
+    a, b = Ledger(0, beta0), Ledger(1, beta0)
+    a.record(np.array([1]), np.array([0.1]))
+    b.merge(a.delta())
+    before = state(b)
+    assert b.merge(a.delta()) == 0 and state(b) == before
+    empty = np.zeros(0, dtype=np.int64)
+    nothing = LedgerDelta(4, {7: AgentDelta(3, 3, 3, empty, np.zeros(0), empty)})
+    assert b.merge(nothing) == 0 and state(b) == before and 7 not in b.known_agents
+
+
+def test_sender_versions_are_held_or_else_the_complete_of_the_entries():
+    from rd2oc_swarm.coverage import AgentDelta
+
+    a = Ledger(2, np.ones(3))
+    a.record(np.array([0]), np.array([0.5]))
+    d = a.delta()
+    assert dict(d.sender_versions) == {2: 1} == dict(d.held)
+    bare = LedgerDelta(3, dict(d.agents))  # no held: built by hand
+    assert dict(bare.sender_versions) == {2: 1}
+    empty = np.zeros(0, dtype=np.int64)
+    assert dict(LedgerDelta(3, {5: AgentDelta(4, 4, 2, empty, np.zeros(0), empty)}).sender_versions) == {5: 2}
+
+
+@SETTINGS
+@given(data=st.data())
+def test_record_one_equals_record(data):
+    n = data.draw(st.integers(1, 8))
+    a, b = Ledger(0, np.full(n, 1.0 / n)), Ledger(0, np.full(n, 1.0 / n))
+    for _ in range(data.draw(st.integers(1, 10))):
+        j = data.draw(st.integers(0, n - 1))
+        amount = data.draw(st.floats(0.0, 0.3, allow_subnormal=False))
+        a.record(np.array([j]), np.array([amount]))
+        b.record_one(j, amount)
+        assert state(a) == state(b)
+
+
+def test_belief_view_is_read_only_and_follows_the_ledger():
+    a = Ledger(0, np.array([0.5, 0.5]))
+    view = a.belief_view
+    with pytest.raises(ValueError):
+        view[0] = 0.0
+    changes = a.changes
+    a.record(np.array([1]), np.array([0.2]))
+    assert a.changes > changes
+    np.testing.assert_array_equal(view, [0.5, 0.3])
+    np.testing.assert_array_equal(copy.deepcopy(a).belief_view, a.belief())
+
+
+def test_merge_many_validates_every_delta_before_merging_any():
+    a, b = Ledger(0, np.ones(3)), Ledger(1, np.ones(3))
+    b.record(np.array([0]), np.array([0.5]))
+    good = b.delta()
+    from rd2oc_swarm.coverage import AgentDelta
+
+    bad = LedgerDelta(3, {1: AgentDelta(1, 0, 1, np.array([0]), np.array([-1.0]), np.array([1]))})
+    with pytest.raises(ProtocolError, match="negative consumed mass"):
+        a.merge_many([good, bad])
+    np.testing.assert_array_equal(a.belief(), np.ones(3))
+    with pytest.raises(ProtocolError, match="for 4 samples"):
+        a.merge_many([good, LedgerDelta(4, {})])

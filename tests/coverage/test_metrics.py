@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rd2oc_swarm.coverage import GroundCost, coverage_progress, uniform_target, w2, w2_result, w2_static
+from rd2oc_swarm.coverage.metrics import w2_pair
 from rd2oc_swarm.errors import LogUnavailableError, ShapeError
 from rd2oc_swarm.manifolds import Euclidean, Sphere
 
@@ -210,6 +211,45 @@ def test_static_agents_are_farther_than_the_target_from_itself():
     # Six agents near the pole against a uniform target: at least the root-mean-square distance
     # from the pole cap to the sphere, sqrt(E[theta^2]) with theta uniform-in-area, minus the cap.
     assert static > np.sqrt(np.pi**2 / 2 - 2) - 0.2
+
+
+# ------------------------------------------------------------ w2 and w2_static together
+@settings(max_examples=10, deadline=None)
+@given(seed=seeds, support=st.sampled_from(["bins", "points"]))
+def test_w2_pair_equals_the_two_calls_where_distances_are_exact(seed, support):
+    rng = np.random.default_rng(seed)
+    S = Sphere(1.0)
+    q = S.random_uniform(60, rng)
+    b = random_weights(rng, 60)
+    x = S.random_uniform(200, rng)
+    starts = S.random_uniform(4, rng)
+    moving, static = w2_pair(S, x, 0.01, starts, q, b, support=support)
+    assert moving == w2(S, x, 0.01, q, b, support=support)
+    assert static == w2_static(S, starts, q, b)
+    import ot
+
+    assert static == pytest.approx(np.sqrt(ot.emd2(np.full(4, 0.25), b, sphere_dist(1.0, starts, q) ** 2)), rel=1e-9)
+
+
+def test_w2_pair_shares_one_ground_and_stays_between_the_truth_and_two_grounds():
+    """With one GroundCost, w2_static may use more exact distances than a fresh one: the
+    cost can only drop, never below the geodesic one."""
+    rng = np.random.default_rng(13)
+    r = 2.0
+    q = Sphere(r).random_uniform(120, rng)
+    b = random_weights(rng, 120)
+    x = Sphere(r).random_uniform(400, rng)
+    starts = Sphere(r).exp(np.array([0.0, 0.0, r]), 0.1 * np.c_[rng.normal(size=(5, 2)), np.zeros(5)])
+    S = ShortLogSphere(r, 0.4)
+    g = GroundCost(S, q)
+    moving, static = w2_pair(S, x, 0.0025, starts, q, b, ground=g)
+    assert g.n_fallback > 0 and g._have_graph.any()
+    assert moving == w2(ShortLogSphere(r, 0.4), x, 0.0025, q, b)
+    alone = w2_static(ShortLogSphere(r, 0.4), starts, q, b)
+    import ot
+
+    exact = np.sqrt(ot.emd2(np.full(5, 0.2), b, sphere_dist(r, starts, q) ** 2))
+    assert exact - 1e-9 <= static <= alone + 1e-12
 
 
 # ------------------------------------------------------------------ errors

@@ -185,7 +185,8 @@ def test_log_status_codes():
     near = M.exp(x, tangent(M, x, [0.3, 1.0, 1.9], rng))
     # x == y; chord beyond log_radius; the two poles of the shortest axis (chord 2 <
     # log_radius 2.09, normal to the surface); far side of the c-pole (chord < log_radius,
-    # distance > log_radius); three solvable pairs.
+    # distance at least pi c > log_radius: x / axes and y / axes are opposite); three
+    # solvable pairs.
     pole = np.array([0.0, 0.0, 1.0])
     off_pole = M.project(np.array([0.2, 0.1, 1.0]))
     xs = np.vstack([x[0], [3.0, 0.0, 0.0], pole, off_pole, x])
@@ -195,7 +196,7 @@ def test_log_status_codes():
     assert status[0] == K.LOG_OK and iters[0] == 0 and np.array_equal(v[0], np.zeros(3))
     assert status[1] == K.LOG_CHORD_FAR and iters[1] == 0
     assert status[2] == K.LOG_DEGENERATE and iters[2] == 0
-    assert status[3] in (K.LOG_NO_CONVERGENCE, K.LOG_NOT_MINIMIZING, K.LOG_TOO_LONG)
+    assert status[3] == K.LOG_FAR and iters[3] == 0
     assert np.all(status[4:] == K.LOG_OK)
     assert np.all((iters[4:] >= 1) & (iters[4:] <= 8))
     assert np.all(m1[4:] > 0) and np.all(np.linalg.norm(v[4:], axis=-1) < M.log_radius)
@@ -208,6 +209,10 @@ def test_log_status_codes():
     [
         ([3.0, 0.0, 0.0], [-3.0, 0.0, 0.0], r"the chord \|y - x\| = 6 is already at least log_radius"),
         ([0.0, 0.0, 1.0], [0.0, 0.0, -1.0], r"y - x \(chord 2\) is normal to the surface at x"),
+        # (0, 2 sin t, cos t) and its mirror through the xy-plane, t = 0.1: chord 2 cos t = 1.99
+        # < 2.09, and x / axes, y / axes are pi - 2t apart, so the distance is at least 2.94.
+        ([0.0, 2 * math.sin(0.1), math.cos(0.1)], [0.0, 2 * math.sin(0.1), -math.cos(0.1)],
+         r"the distance is at least 2\.94\d* \(a lower bound from the inscribed sphere\)"),
     ],
 )
 def test_log_errors_say_why_and_where(x, y, reason):
@@ -239,3 +244,55 @@ def test_newton_converges_in_a_few_iterations_inside_the_radius(axes):
     assert np.all(m1 > 0)
     np.testing.assert_allclose(got, v, rtol=0, atol=1e-11 * max(axes))
     assert np.mean(iters) <= 6.0 and np.median(iters) <= 5
+
+
+@pytest.mark.parametrize(
+    "axes, rel",
+    [pytest.param(a, r, id=shape_id(a)) for a, r in [((1.0, 1.0, 0.99), 1e-12), ((1.0, 1.0, 0.7), 1e-5), ((1.0, 1.0, 1.3), 1e-5)]],
+)
+def test_the_far_test_uses_a_true_lower_bound_of_the_distance(axes, rel):
+    """Against Karney's distances: chord <= bound <= dist, and LOG_FAR only beyond log_radius.
+
+    Pairs with chord < log_radius, half of them near antipodal, where the bound matters.
+    geographiclib's series (``rel``: about 4e-7 off at |f| = 0.3) is close enough for a bound;
+    pygeodesy's GeodesicExact returns distances below the chord for some near-antipodal
+    pairs on the prolate (1, 1, 1.3), so it is not used here.
+    """
+    from . import references as ref
+
+    M = Ellipsoid(*axes)
+    rng = np.random.default_rng(41)
+    x = M.random_uniform(400, rng)
+    y = M.random_uniform(400, rng)
+    y[200:] = M.project(-x[200:] + 0.4 * rng.standard_normal((200, 3)))
+    keep = np.linalg.norm(x - y, axis=1) < M.log_radius
+    x, y = x[keep], y[keep]
+    dist = np.array([ref.spheroid_dist(axes[0], axes[2], p, q) for p, q in zip(x, y)])
+    bound = K.lower_bound(M._params, x, y)
+    chord = np.linalg.norm(x - y, axis=1)
+    assert np.all(bound >= chord - 1e-15)
+    assert np.all(bound <= dist * (1 + rel) + 1e-12)
+    _, status, bad = K.log(M._params, x, y)
+    far = status == K.LOG_FAR
+    assert np.all(dist[far] >= M.log_radius * (1 - rel))
+    assert np.all(status[dist < M.log_radius * (1 - max(rel, 1e-9))] == K.LOG_OK)
+    if axes != (1.0, 1.0, 0.99):  # near a sphere the bound is close to the distance: no far pairs
+        assert np.count_nonzero(far) >= 5
+        # and it does not catch every pair beyond the radius: those still go through Newton
+        assert np.count_nonzero(~far & (status != K.LOG_OK)) >= 1
+
+
+@pytest.mark.parametrize("axes", [(3.0, 2.0, 1.0), (1.2, 1.0, 0.8), (1.0, 3.0, 2.0)], ids=shape_id)
+def test_the_lower_bound_is_below_every_solved_distance(axes):
+    M = Ellipsoid(*axes)
+    rng = np.random.default_rng(42)
+    x = M.random_uniform(600, rng)
+    y = M.random_uniform(600, rng)
+    keep = np.linalg.norm(x - y, axis=1) < M.log_radius
+    x, y = x[keep], y[keep]
+    v, status, bad = K.log(M._params, x, y)
+    ok = status == K.LOG_OK
+    assert 0 < bad < len(x) and np.count_nonzero(status == K.LOG_FAR) >= 5
+    np.testing.assert_allclose(M.exp(x[ok], v[ok]), y[ok], rtol=0, atol=1e-10 * max(axes))
+    bound = K.lower_bound(M._params, x[ok], y[ok])
+    assert np.all(bound <= np.linalg.norm(v[ok], axis=1) * (1 + 1e-12))

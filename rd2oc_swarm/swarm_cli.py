@@ -1,0 +1,267 @@
+"""The swarm's subcommands of ``rd2oc-swarm``: launch, status, add, kill, stop.
+
+:func:`add_swarm_commands` adds them to the main parser's subparsers; each
+sets ``handler`` to a function ``(args, rest) -> int`` (the exit code), as
+the other subcommands do. ``launch`` runs the whole swarm as child processes
+(:func:`rd2oc_swarm.launcher.launch`); the others talk to a running swarm's
+world over zenoh, from any terminal. docs/swarm.md is the user's guide.
+
+Exit codes: 0 success; 1 no world answered, or it refused the request; 2 bad
+arguments; ``launch``: 1 if a process failed, 130 after Ctrl-C (the run
+folder is still written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+DEFAULT_SWARM = "default"
+
+
+def _fail(command: str, exc: Exception | str) -> int:
+    print(f"rd2oc-swarm {command}: error: {exc}", file=sys.stderr)
+    return 2
+
+
+def _swarm_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--swarm", default=DEFAULT_SWARM, metavar="NAME",
+                   help=f"swarm name, [A-Za-z0-9_-]{{1,64}} (default: {DEFAULT_SWARM})")
+
+
+def _client_args(p: argparse.ArgumentParser) -> None:
+    from .bus import add_zenoh_arguments
+    from .launcher import seconds
+
+    _swarm_arg(p)
+    add_zenoh_arguments(p)
+    p.add_argument("--timeout", type=seconds, default=3.0, metavar="S", help="seconds to wait for the world's answer (default 3)")
+
+
+def _point(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers like 1,0,0, got {text!r}") from None
+    if not values or not all(v == v and abs(v) != float("inf") for v in values):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return values
+
+
+def _agent_id(text: str) -> int:
+    from .keys import MAX_AGENT_ID
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an agent id (integer), got {text!r}") from None
+    if not 0 <= value <= MAX_AGENT_ID:
+        raise argparse.ArgumentTypeError(f"expected an agent id in [0, {MAX_AGENT_ID}], got {text!r}")
+    return value
+
+
+# ----------------------------------------------------------------- launch
+def _launch(args: argparse.Namespace, rest: list[str]) -> int:
+    from .errors import Rd2ocError
+    from .keys import validate_swarm
+    from .launcher import LaunchOptions, launch, scenario_argv, scenario_from_args
+    from .records import check_out_dir
+
+    try:
+        validate_swarm(args.swarm, "--swarm")
+        scenario = scenario_from_args(args)
+        scenario.build_manifold()
+        out = args.out or str(Path("runs") / f"launch-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        run_dir = check_out_dir(out)
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except (Rd2ocError, ValueError) as exc:
+        return _fail("launch", exc)
+    world_args = ["--tick-timeout", str(args.tick_timeout)]
+    if args.no_plot:
+        world_args.append("--no-plot")
+    opts = LaunchOptions(
+        scenario_args=scenario_argv(args),
+        agents=scenario.agents,
+        swarm=args.swarm,
+        listen=args.listen,
+        run_dir=run_dir.resolve(),
+        mode=args.mode,
+        zenoh_config=args.zenoh_config,
+        zenoh_set=list(args.zenoh_set or ()),
+        ready_timeout=args.ready_timeout,
+        world_args=world_args,
+    )
+    return launch(opts, out=lambda s: print(s, flush=True))
+
+
+# ----------------------------------------------------------------- clients
+def _session(args: argparse.Namespace):
+    from .bus import config_from_args, open_session
+
+    return open_session(config_from_args(args, "client"), wait_s=min(args.timeout, 2.0))
+
+
+def _client(command: str, args: argparse.Namespace, work) -> int:
+    from .bus import BusError
+    from .errors import Rd2ocError
+    from .keys import validate_swarm
+    from .launcher import AdminError
+
+    try:
+        validate_swarm(args.swarm, "--swarm")
+        with _session(args) as session:
+            return work(session)
+    except AdminError as exc:
+        print(f"rd2oc-swarm {command}: {exc}", file=sys.stderr)
+        return 1
+    except BusError as exc:
+        print(f"rd2oc-swarm {command}: {exc}", file=sys.stderr)
+        return 1
+    except (Rd2ocError, ValueError) as exc:
+        return _fail(command, exc)
+
+
+def _status(args: argparse.Namespace, rest: list[str]) -> int:
+    from .launcher import dumps_status, query_status, status_text
+
+    def work(session: Any) -> int:
+        status = query_status(session, args.swarm, args.timeout)
+        print(dumps_status(status) if args.json else status_text(status))
+        return 0
+
+    return _client("status", args, work)
+
+
+def _add(args: argparse.Namespace, rest: list[str]) -> int:
+    from .errors import ProtocolError
+    from .launcher import AdminError, admin_request
+    from .protocol import decode_add_reply, encode_add_request
+
+    def work(session: Any) -> int:
+        raw = admin_request(session, args.swarm, "add", encode_add_request(args.swarm, args.count, args.at), args.timeout)
+        try:
+            ids = decode_add_reply(raw, args.swarm)
+        except ProtocolError as exc:
+            raise AdminError(f"add: invalid reply: {exc}") from None
+        print("added agents " + " ".join(str(i) for i in ids))
+        return 0
+
+    return _client("add", args, work)
+
+
+def _kill(args: argparse.Namespace, rest: list[str]) -> int:
+    from .errors import ProtocolError
+    from .launcher import AdminError, admin_request
+    from .protocol import decode_kill_reply, encode_kill_request
+
+    def work(session: Any) -> int:
+        raw = admin_request(session, args.swarm, "kill", encode_kill_request(args.swarm, args.ids), args.timeout)
+        try:
+            reply = decode_kill_reply(raw, args.swarm)
+        except ProtocolError as exc:
+            raise AdminError(f"kill: invalid reply: {exc}") from None
+        if reply.killed:
+            print("killed agents " + " ".join(str(i) for i in reply.killed))
+        if reply.unknown:
+            print("unknown agents " + " ".join(str(i) for i in reply.unknown), file=sys.stderr)
+        return 0 if not reply.unknown else 1
+
+    return _client("kill", args, work)
+
+
+def _stop(args: argparse.Namespace, rest: list[str]) -> int:
+    from .errors import ProtocolError
+    from .launcher import AdminError, admin_request, query_status
+    from .protocol import decode_stop_reply, encode_stop_request
+
+    def work(session: Any) -> int:
+        raw = admin_request(session, args.swarm, "stop", encode_stop_request(args.swarm), args.timeout)
+        try:
+            decode_stop_reply(raw, args.swarm)
+        except ProtocolError as exc:
+            raise AdminError(f"stop: invalid reply: {exc}") from None
+        print(f"swarm {args.swarm!r} stopping")
+        if args.wait is None:
+            return 0
+        deadline = time.monotonic() + args.wait
+        while time.monotonic() < deadline:
+            try:
+                query_status(session, args.swarm, timeout=0.5)
+            except AdminError:
+                print(f"swarm {args.swarm!r} stopped")
+                return 0
+            time.sleep(0.2)
+        print(f"rd2oc-swarm stop: the world still answers after {args.wait:g} s", file=sys.stderr)
+        return 1
+
+    return _client("stop", args, work)
+
+
+# ----------------------------------------------------------------- parser
+def add_swarm_commands(subparsers: Any) -> None:
+    """Add ``launch``, ``status``, ``add``, ``kill`` and ``stop`` to ``rd2oc-swarm``'s subparsers.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
+    from .bus import DEFAULT_ENDPOINT, parse_override
+    from .launcher import add_scenario_arguments, seconds
+
+    p = subparsers.add_parser("launch", help="run a distributed swarm: router, world, N agents as processes")
+    add_scenario_arguments(p)
+    _swarm_arg(p)
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="EP", help=f"the router's endpoint (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 configuration for every process")
+    p.add_argument("--zenoh-set", action="append", default=None, type=parse_override, metavar="KEY=JSON5",
+                   help="set one zenoh option in the world and agents, repeatable")
+    p.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep",
+                      help="every tick waits for every agent (default; reproduces simulate)")
+    mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="ticks follow the wall clock")
+    p.set_defaults(mode="lockstep")
+    p.add_argument("--tick-timeout", type=seconds, default=1.0, metavar="S",
+                   help="lockstep: seconds a tick waits for an agent (default 1; keep it below the agents' 2 s lease so a hung agent is counted as missing before it is dropped)")
+    p.add_argument("--ready-timeout", type=seconds, default=60.0, metavar="S",
+                   help="seconds to wait for the world and every agent to be up (default 60)")
+    p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
+    p.set_defaults(handler=_launch)
+
+    p = subparsers.add_parser("status", help="ask a running swarm's world for its status")
+    _client_args(p)
+    p.add_argument("--json", action="store_true", help="one JSON object on one line")
+    p.set_defaults(handler=_status)
+
+    p = subparsers.add_parser("add", help="add agents to a running swarm")
+    _client_args(p)
+    p.add_argument("--count", type=int, default=1, metavar="K", help="agents to add (default 1)")
+    p.add_argument("--at", type=_point, default=None, metavar="X,Y,Z",
+                   help="where they start (projected onto the manifold; default: near the scenario's start)")
+    p.set_defaults(handler=_add)
+
+    p = subparsers.add_parser("kill", help="remove agents from a running swarm")
+    _client_args(p)
+    p.add_argument("ids", type=_agent_id, nargs="+", metavar="ID", help="agent ids")
+    p.set_defaults(handler=_kill)
+
+    p = subparsers.add_parser("stop", help="end a running swarm (the world runs a final tick and writes the run folder)")
+    _client_args(p)
+    p.add_argument("--wait", type=seconds, default=None, metavar="S", help="also wait until the world has exited, up to S seconds")
+    p.set_defaults(handler=_stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one swarm subcommand on its own (until ``rd2oc-swarm`` has them): ``python -m rd2oc_swarm.swarm_cli``."""
+    parser = argparse.ArgumentParser(prog="rd2oc-swarm")
+    add_swarm_commands(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
+    args = parser.parse_args(argv)
+    return int(args.handler(args, []) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""Faults that need their own set-up: garbage on every key, and the world killed under its agents."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from rd2oc_swarm import bus, keys, protocol
+from rd2oc_swarm.launcher import (
+    AdminError,
+    agent_command,
+    free_tcp_endpoint,
+    python_module,
+    query_status,
+    spawn,
+    stop_processes,
+)
+from rd2oc_swarm.plot import plot_trajectories
+from rd2oc_swarm.records import load_run
+from rd2oc_swarm.router import READY_PREFIX
+from rd2oc_swarm.runlog import load_any
+from rd2oc_swarm.scenario import named_scenario
+from rd2oc_swarm.sim import run
+
+from .harness import Launched, swarm_name, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+def _garbage(swarm: str, agent_id: int) -> list[bytes]:
+    """Payloads that must all fail validation: noise, wrong envelopes, bad values, truncations."""
+    good_state = protocol.encode_state(protocol.StateMsg(swarm=swarm, id=agent_id, tick=1, t=0.1,
+                                                         x=np.array([0.0, 0.0, 1.0]), v=np.zeros(3)))
+    obj = msgpack.unpackb(good_state, raw=False)
+    rng = np.random.default_rng(agent_id)
+    out = [b"", b"\x00", b"\xc1\xc1", rng.bytes(64), msgpack.packb([1, 2, 3]), msgpack.packb("hello"),
+           good_state[: len(good_state) // 2]]
+    for change in ({"schema": 99}, {"swarm": "elsewhere"}, {"id": 2**31}, {"tick": -5},
+                   {"x": [float("nan"), 0.0, 1.0]}, {"x": [1e308, -1e308, 1e308]}, {"x": {"dtype": "|O", "shape": [3], "data": b"xxx"}},
+                   {"u": [float("inf"), 0.0, 0.0], "delta": {"n": 1, "agents": "no"}}, {"inbox": "nope"}):
+        bad = dict(obj)
+        bad.update(change)
+        if "u" in change:  # a control message's fields, broken
+            bad = {"schema": 1, "swarm": swarm, "id": agent_id, "tick": 0, "u": change["u"], "delta": change["delta"],
+                   "done": False, "pid": 1}
+        out.append(msgpack.packb(bad, use_bin_type=True))
+    return out
+
+
+@pytest.mark.timeout(180)
+def test_garbage_on_every_key_is_counted_and_moves_nothing(tmp_path):
+    args = ["--scenario", "sphere", "--agents", "3", "--samples", "80", "--steps", "400", "--seed", "5",
+            "--tick-timeout", "20"]
+    sw = Launched(tmp_path, *args, "--no-plot")
+    try:
+        sw.wait_ready()
+        s, sent_world = sw.session, 0
+        token = None
+        for i in (0, 1, 2, 999):
+            for payload in _garbage(sw.swarm, i):
+                s.put(keys.state_key(sw.swarm, i), payload)
+                s.put(keys.control_key(sw.swarm, i), payload)
+                sent_world += 1
+        for payload in _garbage(sw.swarm, 0)[:5]:
+            s.put(f"rd2oc/{sw.swarm}/agent/not-an-id/control", payload)
+            s.put(f"rd2oc/{sw.swarm}/agent/007/control", payload)
+            sent_world += 2
+            for verb in ("setup", *keys.ADMIN_VERBS):
+                key = keys.setup_key(sw.swarm) if verb == "setup" else keys.admin_key(sw.swarm, verb)
+                if verb == "status" and payload == b"":
+                    continue  # an empty status query is valid
+                replies = list(s.get(key, payload=payload, timeout=2.0))
+                assert replies and all(r.err is not None for r in replies), verb
+                sent_world += 1
+        token = s.liveliness().declare_token(f"rd2oc/{sw.swarm}/alive/garbage")
+        sent_world += 1
+        status = sw.wait_status(lambda st: st["rejected_messages"] >= sent_world, 20, "every garbage message counted")
+        assert all(a["alive"] for a in status["agents"])
+        assert sw.wait_exit(120) == 0, sw.err.text() + sw.logs()
+    finally:
+        with contextlib.suppress(Exception):
+            token.undeclare()
+        assert not sw.close()
+    assert "crashed" not in sw.err.text()
+    metrics, arrays = load_run(sw.run_dir)
+    assert metrics["rejected_messages"] >= sent_world
+    assert metrics["misses"] == 0, "a tick timed out"
+    ref = run(named_scenario("sphere").with_overrides(agents=3, samples=80, steps=400, seed=5))
+    np.testing.assert_allclose(arrays["positions"], ref.positions, rtol=0, atol=1e-9)  # nothing moved
+    for i in range(3):
+        log = (sw.run_dir / "logs" / f"agent-{i}.log").read_text()
+        assert "rejected a state message" in log and "final tick 400: done" in log
+
+
+@pytest.mark.timeout(120)
+def test_agents_exit_cleanly_when_the_world_is_killed_and_the_cut_run_plots(tmp_path):
+    ep, swarm, run_dir = free_tcp_endpoint(), swarm_name(), tmp_path / "run"
+    logs = tmp_path / "logs"
+    router = spawn(python_module("rd2oc_swarm.router", "--listen", ep), logs / "router.log")
+    procs = [router]
+    try:
+        wait_until(lambda: router.poll() is None and READY_PREFIX.encode() in (logs / "router.log").read_bytes(), 30,
+                   "the router")
+        world = spawn(python_module("world", "--swarm", swarm, "--connect", ep, "--out", str(run_dir), "--scenario",
+                                    "sphere", "--agents", "3", "--samples", "60", "--steps", "100000", "--no-plot"),
+                      logs / "world.log")
+        agents = [spawn(agent_command(swarm, i, [ep], extra=["--world-timeout", "2"]), logs / f"agent-{i}.log")
+                  for i in range(3)]
+        procs += [world, *agents]
+        conf = bus.zenoh_config("client", connect=[ep])
+        with bus.open_session(conf, wait_s=5) as session:
+
+            def ticking():
+                with contextlib.suppress(AdminError):
+                    return query_status(session, swarm, timeout=1.0)["tick"] >= 10
+                return False
+
+            wait_until(ticking, 60, "the run to tick")
+        world.send_signal(signal.SIGKILL)
+        world.wait(timeout=10)
+        t_kill = time.monotonic()
+        for a in agents:
+            assert a.wait(timeout=20) == 0
+        assert time.monotonic() - t_kill < 15
+        for i in range(3):
+            log = (logs / f"agent-{i}.log").read_text()
+            assert "the world's token is gone" in log and "no world for 2 s: exiting" in log
+    finally:
+        stop_processes([p for p in procs if p.poll() is None], timeouts=(3.0, 3.0, 3.0))
+    metrics, arrays = load_any(run_dir)  # no metrics.json: rebuilt from the journal
+    assert not metrics["complete"] and metrics["ticks"] >= 10
+    assert arrays["positions"].shape[0] == metrics["ticks"]
+    plot_trajectories(arrays, metrics, tmp_path / "cut.png")
+    assert (tmp_path / "cut.png").stat().st_size > 0
+    assert all(p.poll() is not None for p in procs)

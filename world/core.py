@@ -1,0 +1,422 @@
+"""The world's bookkeeping for one run, without any networking: bodies, ticks, routing.
+
+:class:`WorldCore` holds ground truth (every agent's position and velocity),
+decides who hears whom and integrates the dynamics, with exactly the
+simulator's calls (:mod:`rd2oc_swarm.sim`):
+
+- ``build_target`` then ``initial_states`` with ``default_rng(seed)``, in that
+  order, so agent ``i < agents`` starts where ``sim.run`` starts it;
+- ``alpha_for`` for each initial agent's mass per step;
+- per tick, ``neighbours`` at ``x_k`` over the agents taking part, and one
+  batched ``update`` over them.
+
+With every agent answering every tick, the positions are therefore those of
+``sim.run`` bit for bit. The network shell (:mod:`world.world`) feeds it
+controls and presence; this module is what the unit tests drive directly.
+
+Coverage
+--------
+The coverage of ``sim.run`` comes from ``sim.team_belief`` of the agents'
+controllers (their ledgers). The world sees no ledger, but it sees every
+delta an agent hears (it routes them) and every delta it sends, which hold
+every entry of its ledger (its own consumption is in the outgoing delta of
+the same tick). So the world keeps, per agent, a *mirror*
+:class:`~rd2oc_swarm.coverage.ledger.Ledger` that merges the same deltas;
+the merge is a join semilattice, so the mirror is the agent's ledger, and
+``team_belief`` of the mirrors is the simulator's. An agent that left keeps
+its mirror: what it consumed stays consumed.
+
+Agents that join later
+----------------------
+An agent id beyond the scenario's team (added at run time, or an agent
+process started by hand with a new id) starts at rest near
+``agents.start`` (the scenario's tangent Gaussian, drawn from
+``default_rng([seed, 1, id])``, independent of the run's own draws) or at a
+given point projected onto the manifold. Its capacity is the largest of the
+scenario's; its ``alpha`` is ``1 / capacity`` under the ``agent`` convention
+and the team's ``alpha`` under ``team`` (the team's mass budget is not
+re-divided while a run goes on).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rd2oc_swarm.control.rd2oc import alpha_for, update
+from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
+from rd2oc_swarm.errors import ConfigError
+from rd2oc_swarm.protocol import InboxEntry
+from rd2oc_swarm.scenario import Scenario
+from rd2oc_swarm.sim import build_target, check_runnable, initial_states, neighbours, team_belief
+
+#: Index of the runtime-placement stream in ``default_rng([seed, SPAWN_STREAM, id])``.
+SPAWN_STREAM = 1
+
+
+@dataclass
+class Body:
+    """One agent as the world knows it.
+
+    Attributes
+    ----------
+    id : int
+    x, v : ndarray, shape=[n]
+        Ground-truth position and velocity (frozen while the agent is away).
+    alpha : float
+    capacity : int
+    mirror : Ledger
+        The world's copy of the agent's ledger (see the module docstring).
+    set_up : bool
+        The agent asked for its setup (its process exists, or did).
+    alive : bool
+        Its liveliness token exists.
+    joined_at : int or None
+        The first tick it took part in.
+    pid : int
+        Process id it reported (0: unknown).
+    misses : int
+        Ticks it took part in without a control in time.
+    killed : bool
+        Removed by a kill request; never taken back.
+    inbox : list of InboxEntry
+        Deltas to deliver with its next state.
+    late_u : ndarray or None, shape=[n]
+        Realtime: a control that arrived after its tick, applied at the next.
+    done : bool
+        The agent reported it has spent its capacity.
+    """
+
+    id: int
+    x: np.ndarray
+    v: np.ndarray
+    alpha: float
+    capacity: int
+    mirror: Ledger
+    set_up: bool = False
+    alive: bool = False
+    joined_at: int | None = None
+    pid: int = 0
+    misses: int = 0
+    killed: bool = False
+    inbox: list[InboxEntry] = field(default_factory=list)
+    late_u: np.ndarray | None = None
+    done: bool = False
+
+    @property
+    def active(self) -> bool:
+        """Takes part in the next tick: set up, token alive, not killed."""
+        return self.set_up and self.alive and not self.killed
+
+
+class RelayDelta(LedgerDelta):
+    """A delta the world relays: encoded once for all its receivers.
+
+    The world sends one agent's delta to every agent in range, so it keeps
+    the wire form of the first encoding (:meth:`to_wire`).
+    """
+
+    @classmethod
+    def of(cls, delta: LedgerDelta) -> RelayDelta:
+        """``delta`` as a :class:`RelayDelta` (itself if it is one)."""
+        return delta if isinstance(delta, cls) else cls(delta.n_samples, delta.agents, delta.origin, delta.held)
+
+    def to_wire(self) -> dict:
+        wire = self.__dict__.get("_wire")
+        if wire is None:
+            wire = super().to_wire()
+            object.__setattr__(self, "_wire", wire)
+        return wire
+
+
+def _merge_new(ledger: Ledger, delta: LedgerDelta) -> None:
+    """Merge only the parts of ``delta`` that ``ledger`` does not hold yet.
+
+    A ledger at version ``v`` of agent ``q`` holds everything ``q`` did up
+    to ``v``, so an agent entry with ``version <= v`` (and every entry of
+    it, stamped at most ``version``) would change nothing; one with no
+    sample and no version range carries nothing either. Skipping them gives
+    the same ledger as merging the whole delta, for a fraction of the work
+    (the deltas of a crowd repeat each other's news).
+    """
+    held = ledger.versions()
+    fresh = {q: a for q, a in delta.agents.items()
+             if a.version > held.get(q, 0) and (a.n_entries or a.complete > a.since)}
+    if fresh:
+        ledger.merge(LedgerDelta(delta.n_samples, fresh), check=False)
+
+
+@dataclass
+class Control:
+    """What the world applies for one agent at one tick.
+
+    Attributes
+    ----------
+    u : ndarray, shape=[n]
+        Covariant acceleration, tangent at the agent's ``x_k``.
+    delta : LedgerDelta or None
+        Its outgoing delta (None: nothing to relay).
+    """
+
+    u: np.ndarray
+    delta: LedgerDelta | None
+
+
+@dataclass
+class TickResult:
+    """What one tick did, for the journal and the status.
+
+    Attributes
+    ----------
+    tick : int
+    ids : list of int
+        Agents that took part, increasing.
+    x, v : ndarray, shape=[m, n]
+        Their ``x_k``, ``v_k``.
+    u : ndarray, shape=[m, n], or None
+        The accelerations applied (None on the final tick).
+    missed : list of int
+        Took part without a control in time (``u = 0``, or a late one).
+    left : list of int
+        Took part but left during the tick (not moved, not routed).
+    heard : ndarray of int64, shape=[E, 2]
+        Pairs of ids ``(i, j)``, ``i < j``, within range at ``x_k``.
+    coverage : float
+        Coverage progress of the team belief after this tick's consumption.
+    belief_idx : ndarray of int64, shape=[c]
+    belief_val : ndarray, shape=[c]
+        Entries of the team belief that changed during this tick.
+    delta_entries : float
+        Mean entries per delta received this tick.
+    """
+
+    tick: int
+    ids: list[int]
+    x: np.ndarray
+    v: np.ndarray
+    u: np.ndarray | None
+    missed: list[int]
+    left: list[int]
+    heard: np.ndarray
+    coverage: float
+    belief_idx: np.ndarray
+    belief_val: np.ndarray
+    delta_entries: float
+
+
+class WorldCore:
+    """Ground truth and the tick arithmetic of one run (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : Scenario
+
+    Raises
+    ------
+    ConfigError
+        If the scenario cannot run on its manifold (communication range).
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.manifold = scenario.build_manifold()
+        check_runnable(scenario, self.manifold)
+        rng = np.random.default_rng(scenario.seed)
+        self.target = build_target(scenario, self.manifold, rng)
+        x0, v0 = initial_states(scenario, self.manifold, rng)
+        self.samples = np.ascontiguousarray(self.target.samples, dtype=np.float64)
+        self.beta0 = np.ascontiguousarray(self.target.weights, dtype=np.float64)
+        self.n = self.manifold.ambient_dim
+        self.dt = scenario.dt
+        self.bodies: dict[int, Body] = {}
+        for i in range(scenario.agents):
+            alpha = alpha_for(scenario.alpha_convention, scenario.capacities, i)
+            self.bodies[i] = self._body(i, x0[i], v0[i], alpha, scenario.capacities[i])
+        self.tick = 0
+        self.team_belief = self.beta0.copy()
+        self._coverage_progress = None
+
+    # ------------------------------------------------------------- bodies
+    def _body(self, i: int, x: np.ndarray, v: np.ndarray, alpha: float, capacity: int) -> Body:
+        return Body(i, np.array(x, dtype=np.float64), np.array(v, dtype=np.float64), float(alpha), int(capacity),
+                    Ledger(i, self.beta0))
+
+    def late_alpha(self) -> tuple[float, int]:
+        """``(alpha, capacity)`` of an agent that was not in the scenario's team."""
+        sc = self.scenario
+        cap = max(sc.capacities)
+        if sc.alpha_convention == "agent":
+            return alpha_for("agent", [cap], 0), cap
+        return alpha_for(sc.alpha_convention, sc.capacities, 0), cap
+
+    def spawn_point(self, agent_id: int) -> np.ndarray:
+        """Where a late agent starts by default, shape=[n] (see the module docstring)."""
+        sc = self.scenario
+        rng = np.random.default_rng([sc.seed, SPAWN_STREAM, agent_id])
+        centre = self.manifold.project(np.asarray(sc.start, dtype=float))
+        basis = self.manifold.tangent_basis(centre)
+        coeffs = sc.spread * rng.standard_normal(self.manifold.dim)
+        return self.manifold.exp(centre, coeffs @ basis)
+
+    def place(self, agent_id: int, at: np.ndarray | None = None) -> Body:
+        """The body of ``agent_id``, created at rest (at ``at`` projected, or the spawn rule) if new.
+
+        Raises
+        ------
+        ConfigError
+            If ``at`` has the wrong dimension or does not project onto the manifold.
+        """
+        body = self.bodies.get(agent_id)
+        if body is not None:
+            return body
+        if at is None:
+            x = self.spawn_point(agent_id)
+        else:
+            at = np.asarray(at, dtype=np.float64)
+            if at.shape != (self.n,) or not np.all(np.isfinite(at)):
+                raise ConfigError(f"at: expected {self.n} finite coordinates, got shape {at.shape}")
+            try:
+                x = self.manifold.project(at)
+            except ValueError as exc:
+                raise ConfigError(f"at: {exc}") from None
+            if not np.all(np.isfinite(x)):
+                raise ConfigError(f"at: {at.tolist()} has no projection onto the manifold")
+        alpha, cap = self.late_alpha()
+        body = self._body(agent_id, x, np.zeros(self.n), alpha, cap)
+        self.bodies[agent_id] = body
+        return body
+
+    def next_free_id(self) -> int:
+        """The smallest id above every id this run knows."""
+        return max(self.bodies, default=-1) + 1
+
+    def active_ids(self) -> list[int]:
+        """Ids that take part in the next tick, increasing."""
+        return sorted(i for i, b in self.bodies.items() if b.active)
+
+    # ------------------------------------------------------------- ticks
+    def take_inbox(self, agent_id: int) -> list[InboxEntry]:
+        """The deltas to send with agent ``agent_id``'s next state (emptied)."""
+        body = self.bodies[agent_id]
+        inbox, body.inbox = body.inbox, []
+        return inbox
+
+    def step(
+        self,
+        ids: list[int],
+        inboxes: dict[int, list[InboxEntry]],
+        controls: dict[int, Control],
+        left: set[int] = frozenset(),
+        final: bool = False,
+        missed: list[int] | None = None,
+    ) -> TickResult:
+        """Finish tick ``self.tick``: mirrors, coverage, routing, the update.
+
+        Parameters
+        ----------
+        ids : list of int
+            Agents that took part (were sent a state), increasing.
+        inboxes : dict
+            The inbox each of them was sent.
+        controls : dict
+            The control applied for each agent that answered (or a late
+            one); the others get ``u = 0`` and a miss.
+        left : set of int
+            Agents that left during the tick: not moved, not routed, no miss.
+        final : bool
+            The last tick: no routing, no update.
+        missed : list of int or None
+            Who missed the tick (realtime: also those given a late
+            control); None: every agent without a control, except those that left.
+
+        Returns
+        -------
+        TickResult
+        """
+        k = self.tick
+        m = self.manifold
+        bodies = [self.bodies[i] for i in ids]
+        x = np.array([b.x for b in bodies]).reshape(len(ids), self.n)
+        v = np.array([b.v for b in bodies]).reshape(len(ids), self.n)
+        u = np.zeros_like(x)
+        controls = {i: Control(c.u, None if c.delta is None else RelayDelta.of(c.delta)) for i, c in controls.items()}
+        if missed is None:
+            missed = [i for i in ids if i not in controls and i not in left]
+        for i in missed:
+            self.bodies[i].misses += 1
+        entries = []
+        for a, b in enumerate(bodies):
+            for e in inboxes.get(b.id, []):
+                _merge_new(b.mirror, e.delta)
+            c = controls.get(b.id)
+            if c is None:
+                continue
+            u[a] = c.u
+            if c.delta is not None:
+                _merge_new(b.mirror, c.delta)
+                entries.append(c.delta.n_entries)
+        coverage, changed = self._refresh_belief()
+        moving = [a for a, b in enumerate(bodies) if b.id not in left]
+        heard_pairs = np.zeros((0, 2), dtype=np.int64)
+        if not final and moving:
+            mv = np.array(moving, dtype=np.intp)
+            heard = neighbours(m, x[mv], self.scenario.comm_range)
+            mv_ids = [ids[a] for a in moving]
+            for r, i in enumerate(mv_ids):
+                inbox = [
+                    InboxEntry(mv_ids[s], controls[mv_ids[s]].delta)
+                    for s in np.flatnonzero(heard[r])
+                    if mv_ids[s] in controls and controls[mv_ids[s]].delta is not None
+                ]
+                self.bodies[i].inbox = inbox
+            ii, jj = np.nonzero(np.triu(heard, k=1))
+            heard_pairs = np.array([[mv_ids[p], mv_ids[q]] for p, q in zip(ii, jj)], dtype=np.int64).reshape(-1, 2)
+            x_new, v_new = update(m, x[mv], v[mv], u[mv], self.dt)
+            for r, a in enumerate(moving):
+                bodies[a].x = x_new[r].copy()
+                bodies[a].v = v_new[r].copy()
+        for i in ids:
+            if self.bodies[i].joined_at is None:
+                self.bodies[i].joined_at = k
+        result = TickResult(
+            tick=k,
+            ids=list(ids),
+            x=x,
+            v=v,
+            u=None if final else u,
+            missed=list(missed),
+            left=sorted(left),
+            heard=heard_pairs,
+            coverage=coverage,
+            belief_idx=changed,
+            belief_val=self.team_belief[changed].copy(),
+            delta_entries=float(np.mean(entries)) if entries else 0.0,
+        )
+        if not final:
+            self.tick = k + 1
+        return result
+
+    def _refresh_belief(self) -> tuple[float, np.ndarray]:
+        if self._coverage_progress is None:
+            from rd2oc_swarm.coverage.metrics import coverage_progress
+
+            self._coverage_progress = coverage_progress
+        members = [_MirrorView(i, self.bodies[i].mirror) for i in sorted(self.bodies)
+                   if self.bodies[i].joined_at is not None or self.bodies[i].active]
+        belief = team_belief(members) if members else self.beta0.copy()
+        changed = np.flatnonzero(belief != self.team_belief).astype(np.int64)
+        self.team_belief = belief
+        return float(self._coverage_progress(belief, self.beta0)), changed
+
+
+class _MirrorView:
+    """A mirror ledger seen as a controller by :func:`rd2oc_swarm.sim.team_belief`."""
+
+    def __init__(self, agent_id: int, ledger: Ledger) -> None:
+        self.agent_id = agent_id
+        self.ledger = ledger
+
+    @property
+    def belief(self) -> np.ndarray:
+        return self.ledger.belief()

@@ -1,0 +1,74 @@
+"""The world's journal records: what one tick writes to ``ticks.msgpack``.
+
+The format itself (arrays, reading back, final files) is
+:mod:`rd2oc_swarm.runlog`; this module turns the world's objects into its
+records, so the journal can be built and checked without a network.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+from rd2oc_swarm.runlog import pack_array
+
+from .core import TickResult, WorldCore
+
+
+def header_record(core: WorldCore, swarm: str, mode: str) -> dict[str, Any]:
+    """The journal's header fields: scenario, target, mode, swarm, pid, start time."""
+    return {
+        "swarm": swarm,
+        "mode": mode,
+        "scenario": core.scenario.source,
+        "samples": pack_array(core.samples),
+        "beta0": pack_array(core.beta0),
+        "world_pid": os.getpid(),
+        "started": time.time(),
+    }
+
+
+def tick_record(core: WorldCore, result: TickResult, events: list[dict[str, Any]], wall: float,
+                rejected_messages: int = 0) -> dict[str, Any]:
+    """One tick's record (see :mod:`rd2oc_swarm.runlog`).
+
+    ``events`` gets a ``join`` event (with ``alpha`` and ``capacity``) for
+    every agent whose first tick this is.
+    """
+    events = list(events)
+    for i in result.ids:
+        b = core.bodies[i]
+        if b.joined_at == result.tick:
+            events.append({"event": "join", "id": i, "alpha": b.alpha, "capacity": b.capacity})
+    return {
+        "kind": "tick",
+        "tick": result.tick,
+        "t": result.tick * core.dt,
+        "wall": wall,
+        "ids": result.ids,
+        "x": pack_array(result.x),
+        "v": pack_array(result.v),
+        "u": None if result.u is None else pack_array(result.u),
+        "missed": result.missed,
+        "left": result.left,
+        "heard": pack_array(result.heard, "<i8"),
+        "events": events,
+        "coverage": result.coverage,
+        "belief_idx": pack_array(result.belief_idx, "<i8"),
+        "belief_val": pack_array(result.belief_val),
+        "delta_entries": result.delta_entries,
+        "rejected_messages": rejected_messages,
+    }
+
+
+def end_record(core: WorldCore, reason: str, complete: bool, wall: float, rejected_messages: int = 0) -> dict[str, Any]:
+    """The journal's last record, written when the run ends normally."""
+    return {
+        "kind": "end",
+        "tick": core.tick,
+        "reason": reason,
+        "complete": complete,
+        "wall": wall,
+        "rejected_messages": rejected_messages,
+    }

@@ -1,0 +1,693 @@
+"""The world process: the swarm's clock, physics and radio, over Zenoh.
+
+``python -m world --swarm S --out DIR [--scenario NAME | --config FILE] ...``
+
+One zenoh client session. The world
+
+- answers each agent's setup query on ``rd2oc/<S>/world/setup`` (scenario,
+  target samples, its ``alpha`` and capacity);
+- watches ``rd2oc/<S>/alive/*`` (liveliness, with history): an agent takes
+  part in the ticks while its token exists; when the token goes (crash,
+  kill, hang past its lease) it is dropped at once, and taken back when the
+  token returns;
+- runs the ticks (:class:`~world.core.WorldCore` does the arithmetic): per
+  tick it publishes each agent's state on ``rd2oc/<S>/agent/<id>/state``,
+  collects the controls on ``.../control``, integrates, routes each delta to
+  the agents within range, and appends the tick to the run journal;
+- serves ``rd2oc/<S>/admin/{status,add,kill,stop}``;
+- holds the token ``rd2oc/<S>/world/alive`` (agents watch it).
+
+Modes
+-----
+``--lockstep`` (default): a tick waits for every agent taking part, up to
+``--tick-timeout`` (1 s, below the agents' 2 s lease): a missing control is ``u = 0``
+and a miss. With a seed and no faults, the run reproduces ``simulate``.
+
+``--realtime``: ticks follow the wall clock every ``dt``; the controls that
+arrived during a tick are applied at its end, one that arrives after its
+tick ended is a miss for that tick and is applied at the next (projected
+onto the tangent plane at the agent's new position), and a tick the world
+itself could not finish in time (an overrun) shifts the next one.
+
+Every message received is validated (:mod:`rd2oc_swarm.protocol`); one that
+fails is dropped and counted (``rejected_messages`` in the status). Callbacks
+only queue what arrives; all the world's state lives in the main thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from rd2oc_swarm import bus, keys, protocol
+from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
+from rd2oc_swarm.launcher import (
+    NO_SHM,
+    add_scenario_arguments,
+    agent_command,
+    pid_runs,
+    scenario_from_args,
+    seconds,
+    signal_group,
+    spawn,
+    stop_processes,
+    wait_all,
+)
+from rd2oc_swarm.runlog import JournalWriter, finalize
+from rd2oc_swarm.scenario import Scenario
+
+from .core import Body, Control, TickResult, WorldCore
+from .recorder import end_record, header_record, tick_record
+from .wire import encode_state
+
+#: Most events (messages, tokens, queries) queued for the main loop; beyond it they are dropped and counted.
+EVENT_QUEUE = 100_000
+#: Seconds a tick still waits for the control of an agent whose token just went.
+LEAVE_GRACE = 0.2
+#: Seconds an agent process gets to end after the world's last tick before it is signalled.
+CHILD_GRACE = 3.0
+
+PHASES = ("waiting", "running", "finishing", "finished")
+
+
+class _Counter:
+    """A thread-safe counter (callbacks count dropped events)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.value = 0
+
+    def add(self, k: int = 1) -> None:
+        with self._lock:
+            self.value += k
+
+
+class World:
+    """One run of the world (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    swarm : str
+    run_dir : Path
+        An existing empty folder (or one holding only ``logs/``).
+    conf : zenoh.Config
+        The world's own session configuration (client of the router).
+    mode : str
+        ``lockstep`` or ``realtime``.
+    agent_connect : Sequence[str]
+        Endpoints the agents the world spawns connect to.
+    zenoh_config : str or None
+        Passed on to spawned agents.
+    zenoh_set : Sequence[tuple[str, str]]
+        Passed on to spawned agents.
+    tick_timeout : float
+        Lockstep: seconds a tick waits for controls; both modes: for the final tick's.
+    start_timeout : float
+        Seconds to wait for the scenario's team before tick 0.
+    idle_timeout : float
+        Seconds without any agent before the run ends.
+    figure : bool
+        Draw ``trajectories.png`` at the end.
+    spawn_agents : bool
+        Start agent processes for ``add`` requests.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        swarm: str,
+        run_dir: Path,
+        conf: Any,
+        mode: str = "lockstep",
+        agent_connect: Sequence[str] = (),
+        zenoh_config: str | None = None,
+        zenoh_set: Sequence[tuple[str, str]] = (),
+        tick_timeout: float = 1.0,
+        start_timeout: float = 60.0,
+        idle_timeout: float = 60.0,
+        figure: bool = True,
+        spawn_agents: bool = True,
+    ) -> None:
+        if mode not in protocol.MODES:
+            raise ConfigError(f"mode: expected one of {list(protocol.MODES)}, got {mode!r}")
+        self.swarm = keys.validate_swarm(swarm)
+        self.core = WorldCore(scenario)
+        self.scenario = scenario
+        self.run_dir = Path(run_dir)
+        self.conf = conf
+        self.mode = mode
+        self.agent_connect = list(agent_connect)
+        self.zenoh_config = zenoh_config
+        self.zenoh_set = list(zenoh_set)
+        self.tick_timeout = tick_timeout
+        self.start_timeout = start_timeout
+        self.idle_timeout = idle_timeout
+        self.figure = figure
+        self.spawn_agents = spawn_agents
+        self.steps = scenario.steps
+        self.n = self.core.n
+        self.n_samples = int(self.core.samples.shape[0])
+        self.events: queue.Queue = queue.Queue(maxsize=EVENT_QUEUE)
+        self.dropped = _Counter()
+        self.rejected = 0
+        self.late = 0
+        self.overruns = 0
+        self.phase = "waiting"
+        self.tokens: set[int] = set()
+        self.stop_requested: str | None = None
+        self.abort = False
+        self.children: dict[int, subprocess.Popen] = {}
+        self.publishers: dict[int, Any] = {}
+        self.kill_checks: list[tuple[float, int]] = []
+        # the tick in flight
+        self.awaiting: set[int] = set()
+        self.controls: dict[int, Control] = {}
+        self.left: set[int] = set()
+        self.tick_events: list[dict[str, Any]] = []
+        self._late_deltas: dict[int, Any] = {}
+        self.leaving: dict[int, float] = {}
+        self._reported: set[int] = set()
+        self.session: Any = None
+        self.journal: JournalWriter | None = None
+        self.t_start = time.monotonic()
+        self._log_budget = 50
+
+    # ================================================================ logging
+    def log(self, text: str) -> None:
+        print(f"rd2oc-world[{self.swarm}]: {text}", file=sys.stderr, flush=True)
+
+    def reject(self, what: str, exc: Exception | str) -> None:
+        self.rejected += 1
+        if self._log_budget > 0 or self.rejected % 1000 == 0:
+            self._log_budget -= 1
+            self.log(f"rejected {what}: {str(exc)[:200]} (total {self.rejected})")
+
+    @property
+    def rejected_messages(self) -> int:
+        return self.rejected + self.dropped.value
+
+    # ================================================================ callbacks (zenoh threads)
+    def _put(self, event: tuple) -> None:
+        try:
+            self.events.put_nowait(event)
+        except queue.Full:
+            self.dropped.add()
+
+    def _on_control(self, sample: Any) -> None:
+        self._put(("control", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        self._put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def _on_query(self, verb: str):
+        def handler(query: Any) -> None:
+            self._put(("query", verb, query))
+
+        return handler
+
+    # ================================================================ main
+    def run(self) -> int:
+        """Run until the last tick, a stop request or a signal; write the run folder.
+
+        Returns
+        -------
+        int
+            0 after a normal end (last tick, stop, first SIGINT/SIGTERM); 1
+            after an abort (second signal) or when no agent ever joined.
+        """
+        import zenoh
+
+        header = header_record(self.core, self.swarm, self.mode)
+        self.journal = JournalWriter(self.run_dir, header)
+        code, reason, complete = 1, "error", False
+        try:
+            with bus.open_session(self.conf, wait_s=10.0) as session:
+                self.session = session
+                sw = self.swarm
+                # keep every declaration referenced: a dropped token or queryable is undeclared
+                self._declared = [
+                    session.declare_subscriber(keys.control_prefix(sw), self._on_control),
+                    session.liveliness().declare_subscriber(keys.alive_prefix(sw), self._on_alive, history=True),
+                    session.declare_queryable(keys.setup_key(sw), self._on_query("setup")),
+                    *(session.declare_queryable(keys.admin_key(sw, v), self._on_query(v)) for v in keys.ADMIN_VERBS),
+                    session.liveliness().declare_token(keys.world_alive_key(sw)),
+                ]
+                self._zenoh = zenoh
+                self.log(f"ready: pid {os.getpid()}, {self.mode}, {self.steps} steps, run folder {self.run_dir}")
+                try:
+                    if not self._wait_for_team():
+                        reason = "no agents"
+                        return 1
+                    self.phase = "running"
+                    self.t_start = time.monotonic()
+                    reason, complete = self._loop()
+                    code = 1 if self.abort else 0
+                finally:
+                    self.phase = "finished"
+                    self._end_children()
+                    self._write_end(reason, complete)
+        finally:
+            self.journal.close()
+        try:
+            metrics = finalize(self.run_dir, self._extra_metrics(), figure=self.figure)
+            self.log(f"run folder written: {self.run_dir} (coverage {metrics['coverage_progress']:.4f}, "
+                     f"ticks {metrics['ticks']}, misses {metrics['misses']}, rejected {metrics['rejected_messages']})")
+        except Rd2ocError as exc:
+            self.log(f"could not write the final files: {exc}")
+            return 1
+        return code
+
+    def _extra_metrics(self) -> dict[str, Any]:
+        return {
+            "rejected_messages": self.rejected_messages,
+            "late_controls": self.late,
+            "overruns": self.overruns,
+            "world_pid": os.getpid(),
+            "world_cpu_seconds": time.process_time(),
+        }
+
+    def _write_end(self, reason: str, complete: bool) -> None:
+        assert self.journal is not None
+        self.journal.append(end_record(self.core, reason, complete, time.monotonic() - self.t_start, self.rejected_messages))
+
+    # ================================================================ event handling
+    def pump(self, timeout: float) -> None:
+        """Wait up to ``timeout`` seconds for one event, then handle every event queued."""
+        try:
+            ev = self.events.get(timeout=max(min(timeout, 0.1), 0.0)) if timeout > 0 else self.events.get_nowait()
+        except queue.Empty:
+            ev = None
+        if ev is not None:
+            self._handle(ev)
+            self.drain()
+        self._housekeeping()
+
+    def drain(self) -> None:
+        """Handle every event queued now, without waiting."""
+        while True:
+            try:
+                ev = self.events.get_nowait()
+            except queue.Empty:
+                return
+            self._handle(ev)
+
+    def _handle(self, ev: tuple) -> None:
+        kind = ev[0]
+        try:
+            if kind == "control":
+                self._handle_control(ev[1], ev[2])
+            elif kind == "alive":
+                self._handle_alive(ev[1], ev[2])
+            elif kind == "query":
+                self._handle_query(ev[1], ev[2])
+        except ProtocolError as exc:
+            self.reject(kind, exc)
+
+    def _handle_control(self, key: str, payload: bytes) -> None:
+        agent_id = keys.parse_agent_id(key, self.swarm)
+        if not key.endswith("/control"):
+            raise ProtocolError(f"key {key!r:.80}: not a control key")
+        body = self.core.bodies.get(agent_id)
+        if body is None or not body.set_up:
+            raise ProtocolError(f"control from agent {agent_id}, which has not asked for its setup")
+        msg = protocol.decode_control(payload, self.swarm, agent_id, self.n, n_samples=self.n_samples)
+        tick = self.core.tick
+        if msg.tick > tick:
+            raise ProtocolError(f"control.tick: {msg.tick} is ahead of the world's tick {tick}")
+        if body.killed:
+            return
+        body.pid = msg.pid
+        body.done = msg.done
+        if msg.tick == tick and agent_id in self.awaiting:
+            u = np.array(msg.u)
+            try:
+                self.core.manifold.check_tangent(body.x, u, "u")
+            except ValueError as exc:
+                raise ProtocolError(f"control.u of agent {agent_id}: {exc}") from None
+            self.controls[agent_id] = Control(u, msg.delta)
+            self.awaiting.discard(agent_id)
+            self.leaving.pop(agent_id, None)
+            return
+        self.late += 1
+        if self.mode == "realtime" and msg.tick < tick and agent_id not in self.controls:
+            u = self.core.manifold.to_tangent(body.x, np.array(msg.u), check=False)
+            body.late_u = u
+            # the delta still reaches the neighbours, one tick late
+            self._late_deltas[agent_id] = msg.delta
+
+    def _handle_alive(self, key: str, present: bool) -> None:
+        agent_id = keys.parse_agent_id(key, self.swarm)
+        if "/alive/" not in key:
+            raise ProtocolError(f"key {key!r:.80}: not a liveliness key")
+        body = self.core.bodies.get(agent_id)
+        if present:
+            self.tokens.add(agent_id)
+            if body is not None and body.set_up and not body.killed and not body.alive:
+                body.alive = True
+                self.tick_events.append({"event": "back" if body.joined_at is not None else "ready", "id": agent_id})
+                self.log(f"agent {agent_id} is {'back' if body.joined_at is not None else 'ready'}")
+        else:
+            self.tokens.discard(agent_id)
+            if body is not None and body.alive:
+                body.alive = False
+                self.tick_events.append({"event": "leave", "id": agent_id})
+                if self.phase != "finishing":
+                    self.log(f"agent {agent_id} left (liveliness token gone) at tick {self.core.tick}")
+                if agent_id in self.awaiting:
+                    # its control may still be queued behind the token's deletion (other callback thread)
+                    self.leaving[agent_id] = time.monotonic() + LEAVE_GRACE
+
+    # ---------------------------------------------------------------- queries
+    def _handle_query(self, verb: str, query: Any) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        key = keys.setup_key(self.swarm) if verb == "setup" else keys.admin_key(self.swarm, verb)
+        try:
+            reply = getattr(self, f"_q_{verb}")(payload)
+        except ProtocolError as exc:
+            self.reject(f"{verb} query", exc)
+            self._reply_err(query, str(exc))
+        except ConfigError as exc:
+            self._reply_err(query, str(exc))
+        else:
+            with contextlib.suppress(Exception):
+                query.reply(key, reply)
+        finally:
+            with contextlib.suppress(Exception):
+                query.drop()
+
+    def _reply_err(self, query: Any, message: str) -> None:
+        with contextlib.suppress(Exception):
+            query.reply_err(protocol.encode_error(self.swarm, message))
+
+    def _q_setup(self, payload: bytes) -> bytes:
+        agent_id = protocol.decode_setup_request(payload, self.swarm)
+        body = self.core.bodies.get(agent_id)
+        if body is not None and body.killed:
+            raise ConfigError(f"agent {agent_id} was killed in this run; use another id")
+        body = self.core.place(agent_id)
+        if not body.set_up:
+            body.set_up = True
+            self.tick_events.append({"event": "setup", "id": agent_id})
+        if agent_id in self.tokens and not body.alive:
+            body.alive = True
+        msg = protocol.SetupMsg(
+            swarm=self.swarm, id=agent_id, scenario=self.scenario.source, samples=self.core.samples,
+            beta0=self.core.beta0, alpha=body.alpha, capacity=body.capacity, tick=self.core.tick,
+        )  # fmt: skip
+        return protocol.encode_setup(msg)
+
+    def _q_status(self, payload: bytes) -> bytes:
+        protocol.decode_status_request(payload, self.swarm)
+        agents = [
+            protocol.AgentStatus(id=b.id, pid=b.pid, alive=b.alive and not b.killed, misses=b.misses, x=b.x)
+            for b in self.core.bodies.values()
+            if b.set_up or b.joined_at is not None or b.id in self.children
+        ]
+        reply = protocol.StatusReply(
+            swarm=self.swarm, tick=self.core.tick, mode=self.mode, agents=tuple(agents),
+            rejected_messages=self.rejected_messages, misses=sum(b.misses for b in self.core.bodies.values()),
+            steps=self.steps, run_dir=str(self.run_dir.resolve()), world_pid=os.getpid(),
+        )  # fmt: skip
+        obj = reply.as_dict()
+        obj.update({
+            "phase": self.phase, "late_controls": self.late, "overruns": self.overruns, "dt": self.core.dt,
+            "coverage": float(1.0 - self.core.team_belief.sum() / self.core.beta0.sum()),
+            # per agent, as the world's mirror of its ledger knows: mass it consumed, mass it knows consumed
+            "ledgers": [
+                {"id": b.id, "own": float(b.mirror.consumed(b.id).sum()),
+                 "known": float((self.core.beta0 - b.mirror.belief()).sum())}
+                for b in self.core.bodies.values() if b.set_up
+            ],
+        })  # fmt: skip
+        return msgpack.packb(obj, use_bin_type=True)
+
+    def _q_add(self, payload: bytes) -> bytes:
+        req = protocol.decode_add_request(payload, self.swarm, self.n)
+        if self.phase in ("finishing", "finished"):
+            raise ConfigError("the run is ending; no agent can join")
+        ids = []
+        for _ in range(req.count):
+            i = self.core.next_free_id()
+            body = self.core.place(i, req.at)
+            ids.append(i)
+            self.tick_events.append({"event": "add", "id": i, "x": body.x.tolist()})
+            if self.spawn_agents:
+                self._spawn_agent(i)
+        self.log(f"add: agents {ids}" + (f" at {req.at.tolist()}" if req.at is not None else ""))
+        return protocol.encode_add_reply(self.swarm, ids)
+
+    def _q_kill(self, payload: bytes) -> bytes:
+        ids = protocol.decode_kill_request(payload, self.swarm)
+        killed, unknown = [], []
+        for i in ids:
+            body = self.core.bodies.get(i)
+            if body is None or body.killed or not (body.set_up or i in self.children):
+                unknown.append(i)
+                continue
+            self._kill(body)
+            killed.append(i)
+        return protocol.encode_kill_reply(self.swarm, killed, unknown)
+
+    def _q_stop(self, payload: bytes) -> bytes:
+        protocol.decode_stop_request(payload, self.swarm)
+        if self.stop_requested is None:
+            self.stop_requested = "stop"
+            self.log("stop requested")
+        return protocol.encode_stop_reply(self.swarm)
+
+    # ---------------------------------------------------------------- agents
+    def _spawn_agent(self, agent_id: int) -> None:
+        cmd = agent_command(self.swarm, agent_id, self.agent_connect, self.zenoh_config, self.zenoh_set)
+        proc = spawn(cmd, self.run_dir / "logs" / f"agent-{agent_id}.log")
+        self.children[agent_id] = proc
+        self.core.bodies[agent_id].pid = proc.pid
+
+    def _kill(self, body: Body) -> None:
+        """Remove an agent for good: tell it to finish (a final state), signal it if it does not go."""
+        body.killed = True
+        self.tick_events.append({"event": "kill", "id": body.id})
+        if body.id in self.awaiting:
+            self.awaiting.discard(body.id)
+            self.left.add(body.id)
+        if body.alive:
+            self._publish_state(body, self.core.tick, [], final=True)
+        body.alive = False
+        self.kill_checks.append((time.monotonic() + self.tick_timeout, body.id))
+        self.log(f"kill: agent {body.id}")
+
+    def _housekeeping(self) -> None:
+        if self.leaving:
+            now = time.monotonic()
+            for i in [i for i, t in self.leaving.items() if t <= now]:
+                del self.leaving[i]
+                if i in self.awaiting:
+                    self.awaiting.discard(i)
+                    self.left.add(i)
+        if self.kill_checks:
+            now = time.monotonic()
+            due = [c for c in self.kill_checks if c[0] <= now]
+            self.kill_checks = [c for c in self.kill_checks if c[0] > now]
+            for _, i in due:
+                if i not in self.tokens:
+                    continue
+                proc = self.children.get(i)
+                if proc is not None:
+                    signal_group(proc, signal.SIGTERM)
+                elif pid_runs(self.core.bodies[i].pid, "agent", "--id", str(i)):
+                    with contextlib.suppress(OSError):
+                        os.kill(self.core.bodies[i].pid, signal.SIGTERM)
+        for i, proc in self.children.items():
+            if proc.returncode is None and proc.poll() is not None and i not in self._reported:
+                self._reported.add(i)
+                if proc.returncode != 0:
+                    self.log(f"agent {i} (pid {proc.pid}) crashed: exit code {proc.returncode}; not restarted")
+
+    def _end_children(self) -> None:
+        live = [p for p in self.children.values() if p.poll() is None]
+        if live and not wait_all(live, CHILD_GRACE):
+            stop_processes(live)
+
+    # ================================================================ ticks
+    def _publish_state(self, body: Body, tick: int, inbox: list, final: bool) -> None:
+        pub = self.publishers.get(body.id)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                keys.state_key(self.swarm, body.id),
+                congestion_control=self._zenoh.CongestionControl.BLOCK,
+                reliability=self._zenoh.Reliability.RELIABLE,
+            )
+            self.publishers[body.id] = pub
+        pub.put(encode_state(self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v, inbox, final))
+
+    def _wait_for_team(self) -> bool:
+        """Wait for the scenario's agents before tick 0; False if none came."""
+        team = set(range(self.scenario.agents))
+        deadline = time.monotonic() + self.start_timeout
+        while time.monotonic() < deadline and not self.abort and self.stop_requested is None:
+            self.pump(0.05)
+            if team <= set(self.core.active_ids()):
+                return True
+        if self.core.active_ids():
+            missing = sorted(team - set(self.core.active_ids()))
+            self.log(f"starting without agents {missing}: not ready after {self.start_timeout:g} s")
+            return True
+        self.log(f"no agent joined within {self.start_timeout:g} s")
+        return False
+
+    def _begin_tick(self, final: bool) -> tuple[list[int], dict[int, list]]:
+        ids = self.core.active_ids()
+        inboxes = {i: self.core.take_inbox(i) for i in ids}
+        self.awaiting = set(ids)
+        self.controls = {}
+        self.left = set()
+        self.leaving = {}
+        self._late_deltas = {}
+        for i in ids:
+            self._publish_state(self.core.bodies[i], self.core.tick, inboxes[i], final)
+        return ids, inboxes
+
+    def _record(self, result: TickResult) -> None:
+        assert self.journal is not None
+        events, self.tick_events = self.tick_events, []
+        self.journal.append(tick_record(self.core, result, events, time.monotonic() - self.t_start, self.rejected_messages))
+
+    def _loop(self) -> tuple[str, bool]:
+        """The ticks; returns (reason the run ended, whether it reached its last tick)."""
+        idle_since: float | None = None
+        tick_start = time.monotonic()
+        while True:
+            if self.abort:
+                return "abort", False
+            final = self.core.tick >= self.steps or self.stop_requested is not None
+            if final:
+                self.phase = "finishing"
+            if not self.core.active_ids():
+                if final:
+                    return (self.stop_requested or "steps"), self.core.tick >= self.steps
+                idle_since = idle_since or time.monotonic()
+                if time.monotonic() - idle_since > self.idle_timeout:
+                    self.log(f"no agent for {self.idle_timeout:g} s: ending the run")
+                    return "idle", False
+                self.pump(0.05)
+                tick_start = time.monotonic()
+                continue
+            idle_since = None
+            ids, inboxes = self._begin_tick(final)
+            if self.mode == "lockstep" or final:
+                deadline = time.monotonic() + self.tick_timeout
+                while self.awaiting and not self.abort and time.monotonic() < deadline:
+                    self.pump(deadline - time.monotonic())
+            else:
+                tick_end = tick_start + self.core.dt
+                while not self.abort and time.monotonic() < tick_end:
+                    self.pump(tick_end - time.monotonic())
+                now = time.monotonic()
+                if now > tick_end + 0.5 * self.core.dt:
+                    self.overruns += 1
+                    tick_start = now
+                else:
+                    tick_start = tick_end
+            if self.abort:
+                return "abort", False
+            controls = dict(self.controls)
+            missed = None
+            if self.mode == "realtime" and not final:
+                missed = [i for i in ids if i not in controls and i not in self.left]
+                for i in missed:
+                    b = self.core.bodies[i]
+                    if b.late_u is not None:
+                        controls[i] = Control(b.late_u, self._late_deltas.get(i))
+                for i in ids:
+                    self.core.bodies[i].late_u = None
+            result = self.core.step(ids, inboxes, controls, self.left, final=final, missed=missed)
+            self._record(result)
+            if final:
+                return (self.stop_requested or "steps"), self.stop_requested is None
+
+
+# ==================================================================== command line
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rd2oc-world", description="The world of a distributed R-D2OC swarm: clock, physics, radio, records.")
+    p.add_argument("--swarm", default="default", help="swarm name, [A-Za-z0-9_-]{1,64} (default: default)")
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder (must not exist, or hold nothing but logs/ and pids.json)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep", help="wait for every agent each tick (default)")
+    mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="tick with the wall clock every dt")
+    p.set_defaults(mode="lockstep")
+    add_scenario_arguments(p)
+    p.add_argument("--tick-timeout", type=seconds, default=1.0, metavar="S",
+                   help="lockstep: seconds a tick waits for controls (default 1, below the agents' 2 s lease)")
+    p.add_argument("--start-timeout", type=seconds, default=60.0, metavar="S",
+                   help="seconds to wait for the scenario's agents before tick 0 (default 60)")
+    p.add_argument("--idle-timeout", type=seconds, default=60.0, metavar="S",
+                   help="seconds with no agent before the run ends (default 60)")
+    p.add_argument("--lease-ms", type=int, default=bus.AGENT_LEASE_MS, metavar="MS",
+                   help=f"the world's link lease, ms (default {bus.AGENT_LEASE_MS})")
+    p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
+    p.add_argument("--no-spawn", action="store_true", help="add requests place agents but start no process")
+    bus.add_zenoh_arguments(p)
+    return p
+
+
+def _prepare_run_dir(out: str) -> Path:
+    path = Path(out)
+    if path.exists():
+        if not path.is_dir():
+            raise ConfigError(f"--out: {path} exists and is not a folder")
+        if any(c.name not in ("logs", "pids.json") for c in path.iterdir()):
+            raise ConfigError(f"--out: {path} is not empty; choose a new folder")
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "logs").mkdir(exist_ok=True)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m world`` / ``rd2oc-world``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    user_set = list(args.zenoh_set or ())
+    args.zenoh_set = [*NO_SHM, *user_set]  # the user's --zenoh-set comes last and wins
+    try:
+        keys.validate_swarm(args.swarm, "--swarm")
+        scenario = scenario_from_args(args)
+        run_dir = _prepare_run_dir(args.out)
+        conf = bus.config_from_args(args, "client", lease_ms=args.lease_ms)
+        connect = args.connect or (bus.endpoints(conf, "connect/endpoints") if args.zenoh_config else [bus.DEFAULT_ENDPOINT])
+        world = World(
+            scenario, args.swarm, run_dir, conf, mode=args.mode, agent_connect=connect,
+            zenoh_config=args.zenoh_config, zenoh_set=user_set, tick_timeout=args.tick_timeout,
+            start_timeout=args.start_timeout, idle_timeout=args.idle_timeout, figure=not args.no_plot,
+            spawn_agents=not args.no_spawn,
+        )  # fmt: skip
+    except (Rd2ocError, ValueError) as exc:
+        print(f"rd2oc-world: error: {exc}", file=sys.stderr)
+        return 2
+
+    def on_signal(signum: int, frame: object) -> None:
+        if world.stop_requested is None:
+            world.stop_requested = signal.Signals(signum).name
+        else:
+            world.abort = True
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    try:
+        return world.run()
+    except bus.BusError as exc:
+        print(f"rd2oc-world: error: {exc}", file=sys.stderr)
+        return 3
