@@ -17,9 +17,13 @@ def _bench(args: argparse.Namespace, rest: list[str]) -> int:
         from .bench import geometry
 
         return geometry.main(rest)
-    from .bench import step
+    if args.what == "step":
+        from .bench import step
 
-    return step.main(rest)
+        return step.main(rest)
+    from .bench import swarm
+
+    return swarm.main(rest)
 
 
 def _experiment(args: argparse.Namespace, rest: list[str]) -> int:
@@ -34,41 +38,9 @@ def _router(args: argparse.Namespace, rest: list[str]) -> int:
     return router.run(args)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
 def _fail(command: str, exc: Exception) -> int:
     print(f"rd2oc-swarm {command}: error: {exc}", file=sys.stderr)
     return 2
-
-
-def _scenario_from(args: argparse.Namespace):
-    from .scenario import DEFAULT_SCENARIO, load_scenario, named_scenario
-
-    if args.config is not None:
-        scenario = load_scenario(args.config)
-    else:
-        scenario = named_scenario(args.scenario or DEFAULT_SCENARIO)
-    return scenario.with_overrides(
-        agents=args.agents, samples=getattr(args, "samples", None), steps=args.steps, seed=args.seed
-    )
 
 
 def _default_out(prefix: str, name: str) -> str:
@@ -99,11 +71,12 @@ class _Progress:
 
 def _simulate(args: argparse.Namespace, rest: list[str]) -> int:
     from .errors import Rd2ocError
+    from .launcher import scenario_from_args
     from .records import check_out_dir, write_run
     from .sim import run, run_arrays, run_metrics
 
     try:
-        scenario = _scenario_from(args)
+        scenario = scenario_from_args(args)
         out = check_out_dir(args.out or _default_out("simulate", scenario.name))
         result = run(scenario, progress=_Progress(not args.quiet))
         metrics = run_metrics(result)
@@ -133,18 +106,6 @@ def _plot(args: argparse.Namespace, rest: list[str]) -> int:
     return 0
 
 
-def _add_scenario_args(p: argparse.ArgumentParser, samples: bool = True) -> None:
-    group = p.add_mutually_exclusive_group()
-    group.add_argument("--scenario", metavar="NAME", help="a named scenario (default: paper)")
-    group.add_argument("--config", metavar="FILE", help="a TOML scenario file (see docs/scenarios.md)")
-    p.add_argument("--agents", type=_positive_int, metavar="N", help="team size")
-    if samples:
-        p.add_argument("--samples", type=_positive_int, metavar="N", help="target samples")
-    p.add_argument("--steps", type=_positive_int, metavar="N", help="ticks to run")
-    p.add_argument("--seed", type=_seed, metavar="S", help="random seed")
-    p.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rd2oc-swarm",
@@ -153,8 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    from . import launcher, router, swarm_cli
+
     sim = sub.add_parser("simulate", help="run the whole method in one process and record it")
-    _add_scenario_args(sim)
+    launcher.add_scenario_arguments(sim)
+    sim.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
     sim.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(handler=_simulate)
@@ -164,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(handler=_plot)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures (bench WHAT --help)", add_help=False)
-    bench.add_argument("what", choices=["geometry", "step"], help="which benchmark")
+    bench.add_argument("what", choices=["geometry", "step", "swarm"], help="which benchmark")
     bench.set_defaults(handler=_bench, passthrough=True)
 
     exp = sub.add_parser(
@@ -172,8 +136,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     exp.add_argument("name", nargs="?", metavar="NAME", help="bias, descent, objective, timing, trajectories or ablation")
     exp.set_defaults(handler=_experiment, passthrough=True)
-
-    from . import router, swarm_cli
 
     rt = sub.add_parser("router", help="run a zenoh router for swarms (a Python session in router mode)")
     router.add_arguments(rt)

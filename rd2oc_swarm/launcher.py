@@ -30,6 +30,8 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .argtypes import non_negative_int, positive_int, seconds  # noqa: F401  (seconds: re-exported for the CLIs)
 from typing import Any
 
 #: Seconds each stage of :func:`stop_processes` waits (after SIGINT, SIGTERM, SIGKILL).
@@ -215,37 +217,6 @@ def agent_command(swarm: str, agent_id: int, connect: Sequence[str], config_file
 
 
 # ----------------------------------------------------------- scenario options
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
-def seconds(text: str) -> float:
-    """argparse type: a positive, finite number of seconds."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
-    return value
-
-
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """``--scenario/--config``, ``--agents``, ``--samples``, ``--steps``, ``--seed`` (as ``simulate``)."""
     from .scenario import DEFAULT_SCENARIO
@@ -253,10 +224,10 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--scenario", metavar="NAME", help=f"a named scenario (default: {DEFAULT_SCENARIO})")
     group.add_argument("--config", metavar="FILE", help="a TOML scenario file (see docs/scenarios.md)")
-    p.add_argument("--agents", type=_positive_int, metavar="N", help="team size")
-    p.add_argument("--samples", type=_positive_int, metavar="N", help="target samples")
-    p.add_argument("--steps", type=_positive_int, metavar="K", help="ticks to run")
-    p.add_argument("--seed", type=_non_negative_int, metavar="S", help="random seed")
+    p.add_argument("--agents", type=positive_int, metavar="N", help="team size")
+    p.add_argument("--samples", type=positive_int, metavar="N", help="target samples")
+    p.add_argument("--steps", type=positive_int, metavar="K", help="ticks to run")
+    p.add_argument("--seed", type=non_negative_int, metavar="S", help="random seed")
 
 
 def scenario_from_args(args: argparse.Namespace):
@@ -560,6 +531,18 @@ def _wait_ready(session: Any, opts: LaunchOptions, world: subprocess.Popen, agen
     return None
 
 
+def _summary(run_dir: Path) -> str:
+    """One line on a finished run, from its ``metrics.json``."""
+    try:
+        m = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+        return (
+            f"run finished: {m['ticks']} ticks, {m['agents']} agents, coverage_progress {m['coverage_progress']:.4f}, "
+            f"w2 {m['w2']:.4f}, w2_static {m['w2_static']:.4f}, misses {m['misses']}; written to {run_dir}"
+        )
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return f"run finished; written to {run_dir} (metrics unreadable: {exc})"
+
+
 def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen, agents: dict[int, subprocess.Popen],
                foreign: dict[int, int], reported: set[int], stop: _Stop,
                out: Callable[[str], None], err: Callable[[str], None]) -> int:
@@ -577,6 +560,7 @@ def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen, agent
         if world.poll() is not None:
             rc = world.returncode
             if rc == 0 and (opts.run_dir / "metrics.json").is_file():
+                out(_summary(opts.run_dir))
                 return 0
             err(f"launch: the world exited with code {rc} (see {opts.run_dir / 'logs' / 'world.log'})")
             return 1

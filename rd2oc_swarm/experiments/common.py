@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from .. import sim
+from ..argtypes import non_negative_int, positive_int  # noqa: F401  (positive_int: used by the experiments)
 from ..control.rd2oc import AgentController, StageAResult, update
 from ..coverage.ledger import LedgerDelta
 from ..coverage.metrics import coverage_progress
@@ -53,31 +54,10 @@ CONFIDENCE = 0.95
 
 
 # ================================================================ options
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """``--quick``, ``--seed S`` and ``--out DIR``, the options of every experiment."""
     parser.add_argument("--quick", action="store_true", help="a small version that runs in seconds (used by the tests)")
-    parser.add_argument("--seed", type=_seed, default=0, metavar="S", help="random seed (default 0)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, metavar="S", help="random seed (default 0)")
     parser.add_argument("--out", metavar="DIR", help="output folder (must not exist or be empty; "
                         "default runs/experiment-<name>-<time>)")
 

@@ -134,7 +134,8 @@ def test_save_then_load_round_trip(tmp_path_factory, seed, n, suffix, r):
     path = tmp_path_factory.mktemp("t") / f"target{suffix}"
     save_target(path, t)
     back = load_target(path, S)
-    np.testing.assert_allclose(back.samples, t.samples, rtol=0, atol=4e-16 * r)
+    # load_target projects the points back onto the surface: equal up to a few ulps of r.
+    np.testing.assert_allclose(back.samples, t.samples, rtol=0, atol=8 * np.finfo(float).eps * r)
     np.testing.assert_allclose(back.weights, t.weights, rtol=1e-15)
     assert back.name == "target"
     assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary left behind

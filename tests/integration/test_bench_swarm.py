@@ -1,0 +1,139 @@
+"""``rd2oc-swarm bench swarm``: a tiny configuration end to end, its JSON, nothing left running.
+
+The smoke test runs the real benchmark (3 agents x 20 ticks, lockstep and
+realtime) as a child in its own process group; whatever happens, every
+process named in the run folders' ``pids.json`` is ended by pid afterwards.
+It checks the figures' consistency, never their size (no timed assertions).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from rd2oc_swarm.bench.swarm import main, percentiles
+from rd2oc_swarm.launcher import child_env, pid_runs, stop_foreign
+from rd2oc_swarm.scenario import named_scenario
+
+AGENTS, STEPS = 3, 20
+
+
+def _run_pids(root: Path) -> dict[int, tuple[str, ...]]:
+    out: dict[int, tuple[str, ...]] = {}
+    for f in root.glob("*/pids.json"):
+        with contextlib.suppress(OSError, ValueError):
+            p = json.loads(f.read_text())
+            out[p["router"]] = ("rd2oc_swarm.router",)
+            out[p["world"]] = ("world",)
+            out[p["launcher"]] = ("launch",)
+            for i, pid in p["agents"].items():
+                out[pid] = ("agent", "--id", str(i))
+    return out
+
+
+def _check_launch(s: dict, agents: int, steps: int) -> None:
+    assert 0 < s["ready_s"] < s["wall_s"]
+    assert 0 < s["ticks"]["loop_s"] < s["wall_s"]
+    assert s["ticks"]["ticks"] == s["ticks"]["tick_ms"]["n"] == steps + 1
+    m = s["misses"]
+    assert m["agents_present"] == agents and m["agent_ticks"] == agents * steps
+    assert 0 <= m["misses"] <= m["agent_ticks"] and 0.0 <= m["missed_pct"] <= 100.0
+    assert m["complete"] is True and m["rejected_messages"] == 0
+    p = s["probe"]
+    lat = p["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
+    assert 0 < p["controls_seen"] <= m["agent_ticks_with_final"]
+    assert 0.0 <= p["within_dt_pct"] <= 100.0 and p["state_kb_mean"] > 0 and p["control_kb_mean"] > 0
+    c = s["cpu"]
+    assert c["window_s"] > 0 and c["world_s"] >= 0 and c["agents_s"] >= 0 and c["swarm_cores_used"] >= 0
+    mem = s["memory"]
+    assert mem["agents"]["sampled"] == agents
+    rss = mem["agents"]["rss_mb"]
+    assert 0 < rss["min"] <= rss["median"] <= rss["max"] <= mem["agents"]["hwm_mb"]["max"]
+    for role in ("world", "router", "launcher"):
+        assert 0 < mem[role]["rss_mb"] <= mem[role]["hwm_mb"]
+    assert s["leftover_pids"] == []
+    words = {s["pids"]["router"]: ("rd2oc_swarm.router",), s["pids"]["world"]: ("world",)}
+    words.update({pid: ("agent", "--id", i) for i, pid in s["pids"]["agents"].items()})
+    assert not [pid for pid, w in words.items() if pid_runs(pid, *w)]
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_tiny_benchmark_prints_consistent_json(tmp_path):
+    runs = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "rd2oc_swarm.bench.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps",
+           str(STEPS), "--realtime-agents", str(AGENTS), "--realtime-steps", str(STEPS), "--samples", "120",
+           "--interval", "0.2", "--keep", str(runs), "--json"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env=child_env())
+    try:
+        out, err = proc.communicate(timeout=160)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+        left = stop_foreign(_run_pids(runs), timeouts=(5.0, 3.0, 2.0))
+    assert proc.returncode == 0, err[-3000:]
+    assert not left, f"processes left running: {left}"
+    result = json.loads(out.strip().splitlines()[-1])
+
+    lo = result["lockstep"]
+    assert (lo["agents"], lo["steps"], lo["repeat"]) == (AGENTS, STEPS, 1)
+    assert len(lo["simulate_wall_s"]) == len(lo["launch_wall_s"]) == 1
+    assert 0 < lo["simulate_loop_s"][0] < lo["simulate_wall_s"][0]
+    assert lo["ratio_wall"] == pytest.approx(lo["launch_wall_s"][0] / lo["simulate_wall_s"][0])
+    assert lo["goal_met"] == (lo["ratio_wall"] <= lo["goal_ratio"])
+    diff = lo["max_abs_position_diff"][0]
+    assert diff is not None and diff >= 0  # None: the two runs' trajectories had different shapes
+    if lo["launch_misses"] == [0]:
+        assert diff <= 1e-9
+    _check_launch(lo["last_launch"], AGENTS, STEPS)
+
+    rt = result["realtime"]
+    assert (rt["agents"], rt["steps"]) == (AGENTS, STEPS)
+    assert rt["dt"] == named_scenario("paper").dt
+    assert rt["goal_met"] == (rt["misses"]["missed_pct"] < rt["goal_missed_pct"])
+    _check_launch(rt, AGENTS, STEPS)
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["--repeat", "0"], "--repeat: expected a positive integer"),
+        (["--realtime-agents", "-1"], "--realtime-agents: expected a positive integer"),
+        (["--samples", "0"], "--samples: expected a positive integer"),
+        (["--interval", "0"], "--interval: expected a positive number"),
+        (["--timeout", "inf"], "--timeout: expected a positive number"),
+    ],
+)
+def test_bad_arguments_exit_2_and_name_the_option(argv, match, capsys):
+    assert main(argv) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_keep_folder_must_be_empty(tmp_path, capsys):
+    (tmp_path / "something").write_text("x")
+    assert main(["--keep", str(tmp_path)]) == 2
+    assert "--keep" in capsys.readouterr().err
+
+
+@given(st.lists(st.floats(min_value=-1e6, max_value=1e6), min_size=1, max_size=200))
+def test_percentiles_are_ordered_and_bounded(values):
+    p = percentiles(np.array(values))
+    assert min(values) <= p["p50"] <= p["p90"] <= p["p99"] <= p["max"] == max(values)
+    assert p["n"] == len(values)
+
+
+def test_percentiles_of_nothing_is_none():
+    assert percentiles(np.array([])) is None
