@@ -2,9 +2,45 @@
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import numpy as np
 
-from .errors import NonFiniteError, ShapeError
+from .errors import ConfigError, NonFiniteError, ShapeError
+
+
+def check_positive_real(value: object, name: str, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as a float if it is a finite real number > 0 (>= 0 with ``allow_zero``).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``name``, the bound and the value found.
+    """
+    bound = ">= 0" if allow_zero else "> 0"
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ConfigError(f"{name}: expected a finite real number {bound}, got {value!r} ({type(value).__name__})")
+    out = float(value)
+    if not math.isfinite(out) or out < 0.0 or (out == 0.0 and not allow_zero):
+        raise ConfigError(f"{name}: expected a finite real number {bound}, got {out!r}")
+    return out
+
+
+def check_positive_int(value: object, name: str) -> int:
+    """Return ``value`` as an int if it is an integer >= 1 (bools refused).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``name`` and the value found.
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ConfigError(f"{name}: expected an integer >= 1, got {value!r} ({type(value).__name__})")
+    out = int(value)
+    if out < 1:
+        raise ConfigError(f"{name}: expected an integer >= 1, got {out}")
+    return out
 
 
 def as_float_array(value: object, name: str) -> np.ndarray:

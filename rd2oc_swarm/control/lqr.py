@@ -21,8 +21,6 @@ would cost them about 25 MB of resident memory.
 
 from __future__ import annotations
 
-import math
-import numbers
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -30,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from .._arrays import check_positive_int, check_positive_real
 from ..errors import ConfigError
 
 __all__ = [
@@ -45,32 +44,13 @@ CACHE_SIZE = 128
 
 
 # ------------------------------------------------------------------ validation
-def _positive_float(value: object, name: str, *, allow_zero: bool = False) -> float:
-    bound = ">= 0" if allow_zero else "> 0"
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ConfigError(f"{name}: expected a finite real number {bound}, got {value!r} ({type(value).__name__})")
-    out = float(value)
-    if not math.isfinite(out) or out < 0.0 or (out == 0.0 and not allow_zero):
-        raise ConfigError(f"{name}: expected a finite real number {bound}, got {out!r}")
-    return out
-
-
-def _positive_int(value: object, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ConfigError(f"{name}: expected an integer >= 1, got {value!r} ({type(value).__name__})")
-    out = int(value)
-    if out < 1:
-        raise ConfigError(f"{name}: expected an integer >= 1, got {out}")
-    return out
-
-
 def _validate(alpha: object, dt: object, horizon: object, w_f: object, d: object) -> tuple[float, float, int, float, int]:
     return (
-        _positive_float(alpha, "alpha"),
-        _positive_float(dt, "dt"),
-        _positive_int(horizon, "horizon"),
-        _positive_float(w_f, "w_f", allow_zero=True),
-        _positive_int(d, "d"),
+        check_positive_real(alpha, "alpha"),
+        check_positive_real(dt, "dt"),
+        check_positive_int(horizon, "horizon"),
+        check_positive_real(w_f, "w_f", allow_zero=True),
+        check_positive_int(d, "d"),
     )
 
 
@@ -97,8 +77,8 @@ def zoh_double_integrator(dt: float, d: int) -> tuple[np.ndarray, np.ndarray]:
     ConfigError
         If ``dt`` is not a finite number ``> 0`` or ``d`` not an integer ``>= 1``.
     """
-    dt = _positive_float(dt, "dt")
-    d = _positive_int(d, "d")
+    dt = check_positive_real(dt, "dt")
+    d = check_positive_int(d, "d")
     a1, b1 = _zoh_1d(dt)
     eye = np.eye(d)
     return np.kron(a1, eye), np.kron(b1, eye)
@@ -310,7 +290,7 @@ def bench(
         ``T, d, repeats``, ``full_matrix_us`` and ``fast_us`` (median
         microseconds per solve) and ``speedup`` (their ratio).
     """
-    repeats = _positive_int(repeats, "repeats")
+    repeats = check_positive_int(repeats, "repeats")
     args = (alpha, dt, T, w_f, d)
     _validate(*args)
 

@@ -137,7 +137,7 @@ from typing import Any
 
 import numpy as np
 
-from .._arrays import as_float_array, check_shape
+from .._arrays import as_float_array, check_positive_int, check_positive_real, check_shape
 from ..coverage.ledger import Ledger, LedgerDelta
 from ..errors import ConfigError, ProtocolError
 from ..manifolds.base import Manifold
@@ -196,18 +196,6 @@ del _a
 
 
 # ============================================================== validation
-def _positive(value: object, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)) or value <= 0:
-        raise ConfigError(f"{name}: expected a finite number > 0, got {value!r}")
-    return float(value)
-
-
-def _positive_int(value: object, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-        raise ConfigError(f"{name}: expected an integer >= 1, got {value!r}")
-    return int(value)
-
-
 def _check_samples(manifold: Manifold, samples: object, beta: object) -> tuple[np.ndarray, np.ndarray]:
     q = manifold.check_point(samples, "samples")
     check_shape(q, (None, manifold.ambient_dim), "samples")
@@ -784,7 +772,7 @@ def select_local_mass(
 
 def _inputs(manifold: Manifold, x: object, samples: object, beta: object, alpha: object, check: bool):
     if check:
-        alpha = _positive(alpha, "alpha")
+        alpha = check_positive_real(alpha, "alpha")
         x = _check_one_point(manifold, x, "x")
         samples, beta = _check_samples(manifold, samples, beta)
     f64 = np.float64
@@ -940,7 +928,7 @@ def update(
     v_next : ndarray, shape=[..., n]
     """
     if check:
-        dt = _positive(dt, "dt")
+        dt = check_positive_real(dt, "dt")
         x = manifold.check_point(x, "x")
         v = manifold.check_tangent(x, v, "v")
         u = manifold.check_tangent(x, u, "u")
@@ -1069,9 +1057,9 @@ class AgentController:
                  horizon: int, w_f: float, capacity: int) -> None:
         if not isinstance(manifold, Manifold):
             raise TypeError(f"manifold: expected a Manifold, got {type(manifold).__name__}")
-        self.alpha = _positive(alpha, "alpha")
-        self.dt = _positive(dt, "dt")
-        self.capacity = _positive_int(capacity, "capacity")
+        self.alpha = check_positive_real(alpha, "alpha")
+        self.dt = check_positive_real(dt, "dt")
+        self.capacity = check_positive_int(capacity, "capacity")
         samples, weights = _check_samples(manifold, getattr(target, "samples", None), getattr(target, "weights", None))
         self.manifold = manifold
         self.agent_id = int(agent_id)
@@ -1251,8 +1239,8 @@ def bench_step(
         processes on a loaded machine); ``mean_taken`` (samples in the local
         measure per step) and ``far_steps`` (steps that used the far rule).
     """
-    n_samples = _positive_int(n_samples, "n_samples")
-    repeats = _positive_int(repeats, "repeats")
+    n_samples = check_positive_int(n_samples, "n_samples")
+    repeats = check_positive_int(repeats, "repeats")
     rng = np.random.default_rng(seed)
 
     samples = manifold.random_uniform(n_samples, rng)
