@@ -23,6 +23,11 @@ validation (:mod:`rd2oc_swarm.protocol`, a position off the manifold, a
 velocity not tangent) or does not move time forward is dropped and counted.
 On the final state the agent consumes, answers, and exits 0.
 
+With ``--key-file FILE`` (its own key, or the swarm's master with a warning;
+:mod:`rd2oc_swarm.auth`) the agent signs its setup query and its controls,
+and accepts only states and setup replies signed with its key; every
+control reports how many states it rejected (``rejected``).
+
 The world gone
 --------------
 If the world's token disappears the agent waits: if it comes back within
@@ -55,10 +60,11 @@ from typing import Any
 
 import numpy as np
 
-from rd2oc_swarm import bus, keys, protocol
+from rd2oc_swarm import auth, bus, keys, protocol
+from rd2oc_swarm.argtypes import niceness
 from rd2oc_swarm.control.rd2oc import AgentController
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
-from rd2oc_swarm.launcher import NO_SHM
+from rd2oc_swarm.launcher import NO_SHM, quiet_gc
 from rd2oc_swarm.scenario import parse_scenario
 
 #: Most state messages queued; beyond it new ones are dropped and counted.
@@ -82,6 +88,9 @@ class AgentCore:
         The world's setup reply.
     pid : int
         Reported in every control (default: this process's).
+    key : bytes or None
+        This agent's key: accept only states signed with it, sign controls
+        (None: unsigned).
 
     Raises
     ------
@@ -90,9 +99,11 @@ class AgentCore:
         its parameters.
     """
 
-    def __init__(self, swarm: str, agent_id: int, setup: protocol.SetupMsg, pid: int | None = None) -> None:
+    def __init__(self, swarm: str, agent_id: int, setup: protocol.SetupMsg, pid: int | None = None,
+                 key: bytes | None = None) -> None:
         self.swarm = swarm
         self.agent_id = agent_id
+        self.key = key
         try:
             scenario = parse_scenario(setup.scenario, origin="setup.scenario")
             self.manifold = scenario.build_manifold()
@@ -106,6 +117,7 @@ class AgentCore:
             raise ConfigError(f"setup: {exc}") from None
         self.n = self.manifold.ambient_dim
         self.n_samples = int(setup.samples.shape[0])
+        self._mass0 = float(np.sum(setup.beta0))
         self.pid = os.getpid() if pid is None else pid
         self.last_tick = -1
         self.rejected = 0
@@ -115,6 +127,8 @@ class AgentCore:
     def decode(self, payload: bytes) -> protocol.StateMsg | None:
         """A state that validates and moves time forward, or None (counted)."""
         try:
+            if self.key is not None:
+                _, payload = protocol.decode_signed(payload, "state", self.swarm, self._key, self.agent_id)
             msg = protocol.decode_state(payload, self.swarm, self.agent_id, self.n, self.n_samples)
             with np.errstate(over="ignore", invalid="ignore"):  # huge coordinates: refused below, quietly
                 self.manifold.check_point(msg.x, "state.x")
@@ -128,6 +142,17 @@ class AgentCore:
             return None
         self.last_tick = msg.tick
         return msg
+
+    def _key(self, agent_id: int) -> bytes:
+        assert self.key is not None
+        return self.key
+
+    def encode(self, control: protocol.ControlMsg) -> bytes:
+        """A control's payload, signed with this agent's key if it has one."""
+        payload = protocol.encode_control(control)
+        if self.key is None:
+            return payload
+        return protocol.encode_signed(payload, "control", self.swarm, self.agent_id, self.key)
 
     def handle(self, payloads: Sequence[bytes]) -> tuple[protocol.ControlMsg | None, bool]:
         """Process the states received since the last call (oldest first).
@@ -143,8 +168,8 @@ class AgentCore:
         if not states:
             return None, False
         c = self.controller
-        for s in states:
-            c.incoming(s.deltas, check=False)
+        # oldest first; each sender's newest delta is what its versions are read from
+        c.incoming([d for s in states for d in s.deltas], check=False)
         newest = states[-1]
         if newest.tick > 0:
             c.consume(newest.x)
@@ -152,7 +177,8 @@ class AgentCore:
         delta = c.outgoing()
         msg = protocol.ControlMsg(
             swarm=self.swarm, id=self.agent_id, tick=newest.tick, u=u, delta=delta,
-            done=bool(newest.final or c.done), pid=self.pid,
+            done=bool(newest.final or c.done), pid=self.pid, rejected=self.rejected,
+            known=max(self._mass0 - float(c.belief.sum()), 0.0),
         )  # fmt: skip
         return msg, newest.final
 
@@ -161,9 +187,11 @@ class AgentCore:
 class AgentProcess:
     """The zenoh side of one agent (see the module docstring)."""
 
-    def __init__(self, swarm: str, agent_id: int, conf: Any, setup_timeout: float, world_timeout: float) -> None:
+    def __init__(self, swarm: str, agent_id: int, conf: Any, setup_timeout: float, world_timeout: float,
+                 key: bytes | None = None) -> None:
         self.swarm = swarm
         self.agent_id = agent_id
+        self.key = key
         self.conf = conf
         self.setup_timeout = setup_timeout
         self.world_timeout = world_timeout
@@ -190,13 +218,18 @@ class AgentProcess:
             The world answered with an error.
         """
         request = protocol.encode_setup_request(self.swarm, self.agent_id)
+        if self.key is not None:
+            request = protocol.encode_signed(request, "setup-request", self.swarm, self.agent_id, self.key)
         key = keys.setup_key(self.swarm)
         while time.monotonic() < deadline and self.stop_signal is None:
             timeout = max(0.1, min(1.0, deadline - time.monotonic()))
             for reply in session.get(key, payload=request, timeout=timeout):
                 if reply.ok is not None:
                     try:
-                        return protocol.decode_setup(reply.ok.payload.to_bytes(), self.swarm, self.agent_id)
+                        raw = reply.ok.payload.to_bytes()
+                        if self.key is not None:
+                            _, raw = protocol.decode_signed(raw, "setup", self.swarm, lambda i: self.key, self.agent_id)
+                        return protocol.decode_setup(raw, self.swarm, self.agent_id)
                     except ProtocolError as exc:
                         self.log(f"rejected setup reply: {exc}")
                         continue
@@ -234,7 +267,7 @@ class AgentProcess:
                 self.log(f"no world of swarm {sw!r} answered within {self.setup_timeout:g} s")
                 return EXIT_NO_WORLD
             try:
-                core = AgentCore(sw, me, setup)
+                core = AgentCore(sw, me, setup, key=self.key)
             except ConfigError as exc:
                 self.log(f"unusable setup: {exc}")
                 return EXIT_USAGE
@@ -244,6 +277,7 @@ class AgentProcess:
                 reliability=zenoh.Reliability.RELIABLE,
             )
             declared.append(session.liveliness().declare_token(keys.alive_key(sw, me)))
+            quiet_gc()
             self.log(f"ready: pid {os.getpid()}, joins at tick {setup.tick}, alpha {setup.alpha:.6g}")
             try:
                 return self._loop(session, core, pub)
@@ -278,7 +312,7 @@ class AgentProcess:
                 if core.rejected > before:
                     self._log_reject(core)
                 if control is not None:
-                    pub.put(protocol.encode_control(control))
+                    pub.put(core.encode(control))
                     if final:
                         self.log(f"final tick {control.tick}: done (cpu {time.process_time():.2f} s)")
                         return EXIT_OK
@@ -333,8 +367,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for the world's setup (default 30)")
     p.add_argument("--world-timeout", type=_seconds, default=10.0, metavar="S",
                    help="seconds to wait for a world that went away before exiting (default 10)")
+    p.add_argument("--nice", type=niceness, default=0, metavar="N",
+                   help="add N (0-19) to this process's nice value: on a host it shares with the world, "
+                        "the world (the clock) then gets the CPU first (default 0; launch passes its --agent-nice)")
     p.add_argument("--lease-ms", type=int, default=bus.AGENT_LEASE_MS, metavar="MS",
                    help=f"link lease, ms: a hung agent is dropped after about this long (default {bus.AGENT_LEASE_MS})")
+    p.add_argument("--key-file", metavar="FILE", default=None,
+                   help="this agent's key (rd2oc-swarm keys agent ...): sign controls, accept only signed states "
+                        "(default: unsigned)")
     bus.add_zenoh_arguments(p)
     return p
 
@@ -346,10 +386,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         keys.validate_swarm(args.swarm, "--swarm")
         conf = bus.config_from_args(args, "client", lease_ms=args.lease_ms)
+        key = None
+        if args.key_file is not None:
+            key = auth.read_agent_key(args.key_file, args.swarm, args.id,
+                                      warn=lambda text: print(f"rd2oc-agent: warning: {text}", file=sys.stderr))
     except (Rd2ocError, ValueError) as exc:
         print(f"rd2oc-agent: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    proc = AgentProcess(args.swarm, args.id, conf, args.setup_timeout, args.world_timeout)
+    if args.nice:
+        os.nice(args.nice)
+    proc = AgentProcess(args.swarm, args.id, conf, args.setup_timeout, args.world_timeout, key)
 
     def on_signal(signum: int, frame: object) -> None:
         proc.stop_signal = signum

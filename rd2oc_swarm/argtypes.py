@@ -35,3 +35,11 @@ def seconds(text: str) -> float:
     if not (0 < value and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
     return value
+
+
+def niceness(text: str) -> int:
+    """A nice value to add, 0 to 19."""
+    value = _integer(text, 0, "an integer in [0, 19]")
+    if value > 19:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 19], got {text!r}")
+    return value

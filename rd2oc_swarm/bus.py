@@ -12,6 +12,12 @@ its configuration with :func:`zenoh_config`, in this order:
 5. the link lease (``transport/link/tx/lease``, ms), when given;
 6. ``--zenoh-set KEY=JSON5`` overrides, last, in order.
 
+Files the configuration names for TLS and user/password authentication
+(:data:`SECURITY_FILES`) must exist, and a user goes with a password
+(:func:`check_security`, run last), so that a typo is a clear error here
+rather than zenoh's "Unable to connect" later; deploy/secure/ holds the
+secure profile's configurations (docs/security.md).
+
 Defaults: the router listens on :data:`DEFAULT_ENDPOINT`
 (``tcp/127.0.0.1:7447``, loopback only); clients connect to it. To span
 hosts, listen on ``tcp/0.0.0.0:7447`` (or ``tcp/[::]:7447``) and connect to
@@ -38,6 +44,15 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Link lease (ms) the agents use, so a hung agent's liveliness token goes in about this long.
 AGENT_LEASE_MS = 2000
 MODES = ("router", "peer", "client")
+#: Zenoh settings that name a file for TLS or user/password authentication.
+SECURITY_FILES = (
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/auth/usrpwd/dictionary_file",
+)
 
 
 class BusError(Rd2ocError, RuntimeError):
@@ -149,7 +164,47 @@ def zenoh_config(
             raise ConfigError(f"overrides: expected (key, json5 value) pairs, got {item!r}")
         key, value = item
         _set(conf, str(key), str(value), f"override {key}")
+    check_security(conf)
     return conf
+
+
+def _setting(conf: zenoh.Config, key: str) -> object:
+    try:
+        return json.loads(conf.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def check_security(conf: zenoh.Config) -> None:
+    """Check the TLS and user/password settings of ``conf``: named files exist, user and password go together.
+
+    Raises
+    ------
+    ConfigError
+        Naming the setting and the file.
+    """
+    for key in SECURITY_FILES:
+        path = _setting(conf, key)
+        if path is not None and not (isinstance(path, str) and os.path.isfile(path)):
+            raise ConfigError(f"{key}: no such file {path!r}")
+    user = _setting(conf, "transport/auth/usrpwd/user")
+    password = _setting(conf, "transport/auth/usrpwd/password")
+    if (user is None) != (password is None):
+        given, missing = ("user", "password") if password is None else ("password", "user")
+        raise ConfigError(f"transport/auth/usrpwd: a {given} without a {missing}; set both (or neither)")
+
+
+def _secure_hint(conf: zenoh.Config) -> str:
+    """What to check when a session with TLS or user/password authentication does not open."""
+    eps = _setting(conf, "connect/endpoints")
+    eps = eps if isinstance(eps, list) else []
+    tls = any(str(e).startswith("tls/") for e in eps)
+    usrpwd = _setting(conf, "transport/auth/usrpwd/user") is not None
+    if not (tls or usrpwd):
+        return ""
+    checks = (["the CA certificate (transport/link/tls/root_ca_certificate) and the router's name in the endpoint"]
+              if tls else []) + (["the user and password"] if usrpwd else [])
+    return f" (if the router is up, it refused to authenticate this session: check {' and '.join(checks)})"
 
 
 def parse_override(text: str) -> tuple[str, str]:
@@ -237,7 +292,7 @@ def open_with_retry(conf: zenoh.Config, wait_s: float = 0.0, interval_s: float =
             return zenoh.open(conf)
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
-                raise BusError(f"cannot open a zenoh session: {_short(exc)}") from None
+                raise BusError(f"cannot open a zenoh session: {_short(exc)}{_secure_hint(conf)}") from None
         time.sleep(interval_s)
 
 

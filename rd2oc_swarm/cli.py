@@ -21,6 +21,14 @@ def _bench(args: argparse.Namespace, rest: list[str]) -> int:
         from .bench import step
 
         return step.main(rest)
+    if args.what == "netns":
+        from .bench import netns
+
+        return netns.main(rest)
+    if args.what == "sim":
+        from .bench import sim
+
+        return sim.main(rest)
     from .bench import swarm
 
     return swarm.main(rest)
@@ -36,6 +44,52 @@ def _router(args: argparse.Namespace, rest: list[str]) -> int:
     from . import router
 
     return router.run(args)
+
+
+def _keys(args: argparse.Namespace, rest: list[str]) -> int:
+    from . import auth
+    from .errors import Rd2ocError
+    from .keys import validate_agent_id, validate_swarm
+
+    command = f"keys {args.action}"
+    try:
+        if args.action == "new":
+            path = auth.write_master(args.file)
+            print(f"master key written to {path} (mode 0600): give it to the world only", file=sys.stderr)
+            return 0
+        swarm = validate_swarm(args.swarm, "--swarm")
+        agent_id = validate_agent_id(args.id, "--id")
+        master = auth.read_master(args.master)
+        text = auth.format_agent_key(auth.agent_key(master, swarm, agent_id), swarm, agent_id)
+        if args.out is None:
+            sys.stdout.write(text)
+        else:
+            path = auth.write_key_file(args.out, text)
+            print(f"agent {agent_id}'s key of swarm {swarm!r} written to {path} (mode 0600)", file=sys.stderr)
+    except (Rd2ocError, ValueError) as exc:
+        return _fail(command, exc)
+    return 0
+
+
+def _agent_id_arg(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an agent id (integer), got {text!r}") from None
+
+
+def _add_keys_command(sub: argparse._SubParsersAction) -> None:
+    keys = sub.add_parser("keys", help="message keys of the secure profile: a swarm's master, an agent's key")
+    actions = keys.add_subparsers(dest="action", required=True, metavar="ACTION")
+    new = actions.add_parser("new", help="write a new master key file (mode 0600; never overwrites one)")
+    new.add_argument("file", metavar="FILE", help="where to write it (must not exist)")
+    agent = actions.add_parser("agent", help="derive one agent's key file from the master (for the agent's host)")
+    agent.add_argument("--master", required=True, metavar="FILE", help="the swarm's master key file")
+    agent.add_argument("--swarm", default="default", metavar="NAME", help="swarm name (default: default)")
+    agent.add_argument("--id", required=True, type=_agent_id_arg, metavar="I", help="the agent's id")
+    agent.add_argument("--out", metavar="FILE", default=None,
+                       help="write the key file here (mode 0600; must not exist); default: print it to stdout")
+    keys.set_defaults(handler=_keys)
 
 
 def _fail(command: str, exc: Exception) -> int:
@@ -128,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(handler=_plot)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures (bench WHAT --help)", add_help=False)
-    bench.add_argument("what", choices=["geometry", "step", "swarm"], help="which benchmark")
+    bench.add_argument("what", choices=["geometry", "step", "sim", "swarm", "netns"], help="which benchmark")
     bench.set_defaults(handler=_bench, passthrough=True)
 
     exp = sub.add_parser(
@@ -141,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     router.add_arguments(rt)
     rt.set_defaults(handler=_router)
     swarm_cli.add_swarm_commands(sub)
+    _add_keys_command(sub)
     return parser
 
 

@@ -9,10 +9,13 @@ SIGINT, then SIGTERM, then SIGKILL, each after a timeout
 (:func:`stop_processes`). Children write their output to log files in the
 run folder's ``logs/``.
 
-:func:`launch` is ``rd2oc-swarm launch``: router, world, ``N`` agents,
-readiness by a status reply from the world (never a bare sleep), then
-supervision until the world ends the run. :func:`admin_request` is the
-client side of ``status``, ``add``, ``kill`` and ``stop``.
+:func:`launch` is ``rd2oc-swarm launch``: router, world, ``N`` agents (or
+any subset of these pieces, for one host of a swarm that spans several:
+:attr:`LaunchOptions.pieces`), readiness by a status reply from the world
+(never a bare sleep), then supervision until the world ends the run (or,
+without a world here, until this launcher's agents have ended).
+:func:`admin_request` is the client side of ``status``, ``add``, ``kill``
+and ``stop``.
 """
 
 from __future__ import annotations
@@ -34,6 +37,10 @@ from pathlib import Path
 from .argtypes import non_negative_int, positive_int, seconds  # noqa: F401  (seconds: re-exported for the CLIs)
 from typing import Any
 
+#: The pieces ``rd2oc-swarm launch`` can start (``--pieces``), in the order it starts them.
+PIECES = ("router", "world", "agents")
+#: The launcher's router endpoint when none is given (``bus.DEFAULT_ENDPOINT``, without importing zenoh).
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 #: Seconds each stage of :func:`stop_processes` waits (after SIGINT, SIGTERM, SIGKILL).
 STOP_TIMEOUTS = (5.0, 3.0, 2.0)
 #: Zenoh settings the world and the agents apply before the user's ``--zenoh-set``:
@@ -41,6 +48,26 @@ STOP_TIMEOUTS = (5.0, 3.0, 2.0)
 #: sends or receives a message above 3 kB, while the swarm's messages are a few kB, so
 #: it is off (``--zenoh-set transport/shared_memory/enabled=true`` turns it back on).
 NO_SHM = (("transport/shared_memory/enabled", "false"),)
+#: Nice value added to agents started on the world's host (by ``launch`` with the world, or by the
+#: world on ``add``): on a host shared by many agents the world, the one clock, gets the CPU first.
+AGENT_NICE = 5
+
+
+def quiet_gc() -> None:
+    """Make the cyclic garbage collector's pauses short for a process about to run ticks.
+
+    Everything built during start-up (modules, the scenario, the samples,
+    zenoh's objects) is collected once and then frozen out of the
+    collector's generations (:func:`gc.freeze`), so a collection during the
+    ticks walks only what the ticks made. Without it, collections of the
+    oldest generation in the middle of a run took tens of milliseconds here
+    (measured with ``gc.callbacks``) in processes that must answer within a
+    tick.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
 
 
 # ----------------------------------------------------------- child processes
@@ -351,6 +378,80 @@ def _plain(value: Any, depth: int = 0) -> bool:
     return False
 
 
+# ----------------------------------------------------------- pieces and ids
+def parse_pieces(text: str) -> frozenset[str]:
+    """``--pieces``: a comma-separated subset of :data:`PIECES`, e.g. ``router,agents`` (argparse type)."""
+    names = [t.strip() for t in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(PIECES)}, got {text!r}")
+    for name in names:
+        if name not in PIECES:
+            raise argparse.ArgumentTypeError(f"unknown piece {name!r} in {text!r}: expected some of {', '.join(PIECES)}")
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"a piece is named twice in {text!r}")
+    return frozenset(names)
+
+
+def parse_ids(text: str) -> list[int]:
+    """``--ids``: agent ids as ``A-B`` (inclusive), ``3,4,7``, or both (``0-3,7``); sorted (argparse type)."""
+    from .keys import MAX_AGENT_ID
+
+    ids: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise argparse.ArgumentTypeError(f"expected agent ids like 0-3, 3,4,7 or 0-3,7, got {text!r}")
+        a, b = int(lo), int(hi) if sep else int(lo)
+        if a > b:
+            raise argparse.ArgumentTypeError(f"empty id range {part.strip()!r} in {text!r}: write the smaller id first")
+        if b > MAX_AGENT_ID:
+            raise argparse.ArgumentTypeError(f"agent id {b} in {text!r} is above the largest id, {MAX_AGENT_ID}")
+        ids += range(a, b + 1)
+    twice = sorted({i for i in ids if ids.count(i) > 1})
+    if twice:
+        raise argparse.ArgumentTypeError(f"agent id {twice[0]} is given twice in {text!r}")
+    return sorted(ids)
+
+
+def format_ids(ids: Iterable[int]) -> str:
+    """Ids as :func:`parse_ids` reads them, runs compressed: ``[0, 1, 2, 5]`` -> ``"0-2,5"``."""
+    ids = sorted(ids)
+    runs: list[str] = []
+    start = prev = None
+    for i in [*ids, None]:
+        if start is not None and (i is None or i != prev + 1):
+            runs.append(str(start) if start == prev else f"{start}-{prev}")
+            start = None
+        if i is not None and start is None:
+            start = i
+        prev = i
+    return ",".join(runs)
+
+
+def router_listen(listen: Sequence[str], config_file: str | None) -> list[str]:
+    """The endpoints a launcher's router listens on: ``listen`` if given, else the file's, else the default.
+
+    Raises
+    ------
+    ConfigError
+        If ``config_file`` cannot be read as a zenoh configuration.
+    """
+    import zenoh
+
+    from . import bus
+
+    if listen:
+        return list(listen)
+    if config_file is not None:
+        conf = bus.zenoh_config("router", config_file=config_file, default_listen=())
+        # zenoh's own default (tcp/[::]:7447 for a router) is not the file's choice
+        if conf.get_json("listen/endpoints") != zenoh.Config().get_json("listen/endpoints"):
+            given = bus.endpoints(conf)
+            if given:
+                return given
+    return [bus.DEFAULT_ENDPOINT]
+
+
 # ----------------------------------------------------------- launch
 @dataclass
 class LaunchOptions:
@@ -361,26 +462,47 @@ class LaunchOptions:
     scenario_args : list of str
         Passed to the world as is: ``--scenario``/``--config`` and overrides.
     agents : int
-        Agents to start (the scenario's team size after overrides).
+        The scenario's team size after overrides (the default agent ids are ``0 .. agents-1``).
     swarm : str
-    listen : str
-        The router's endpoint.
+    listen : list of str
+        The router's endpoints (a string is taken as one); this host's world
+        and agents connect to the first (:func:`client_endpoint`). Only with
+        the router piece.
     run_dir : Path
     mode : str
         ``lockstep`` or ``realtime``.
     zenoh_config : str or None
+        Zenoh configuration of the world, the agents and the launcher's own
+        session (and of the router, unless ``router_config`` is given).
     zenoh_set : list of (key, value)
     ready_timeout : float
         Seconds to wait for the world and every agent.
     quiet : bool
     world_args : list of str
         Further options for the world.
+    pieces : frozenset of str
+        What this launcher starts: a subset of :data:`PIECES` (default all three).
+    agent_ids : list of int or None
+        The agents this launcher starts (None: ``0 .. agents-1``).
+    connect : list of str
+        Without the router piece: the router (on another host, or started
+        separately) that the world and agents connect to.
+    router_connect : list of str
+        Routers on other hosts that this launcher's router connects to.
+    router_config : str or None
+        The router's own zenoh configuration file.
+    agent_args : list of str
+        Further options for every agent (e.g. ``--world-timeout 60``).
+    key_file : str or None
+        The swarm's master key (secure profile): passed to the world; each
+        agent started here gets its own key file, ``<run_dir>/keys/agent-<i>.key``
+        (mode 0600, removed when the launcher ends). None: unsigned messages.
     """
 
     scenario_args: list[str]
     agents: int
     swarm: str
-    listen: str
+    listen: list[str]
     run_dir: Path
     mode: str = "lockstep"
     zenoh_config: str | None = None
@@ -388,6 +510,69 @@ class LaunchOptions:
     ready_timeout: float = 60.0
     quiet: bool = False
     world_args: list[str] = field(default_factory=list)
+    pieces: frozenset[str] = frozenset(PIECES)
+    agent_ids: list[int] | None = None
+    connect: list[str] = field(default_factory=list)
+    router_connect: list[str] = field(default_factory=list)
+    router_config: str | None = None
+    agent_args: list[str] = field(default_factory=list)
+    key_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.listen, str):
+            self.listen = [self.listen]
+        self.pieces = frozenset(self.pieces)
+
+    @property
+    def ids(self) -> list[int]:
+        """The ids of the agents this launcher starts (none without the agents piece)."""
+        if "agents" not in self.pieces:
+            return []
+        return list(range(self.agents)) if self.agent_ids is None else list(self.agent_ids)
+
+    @property
+    def client_connect(self) -> list[str]:
+        """Where this launcher's world, agents and own session connect."""
+        if "router" in self.pieces:
+            return [client_endpoint(self.listen[0] if self.listen else DEFAULT_LISTEN)]
+        return list(self.connect)
+
+    def check(self) -> None:
+        """Refuse combinations that cannot work, naming the options.
+
+        Raises
+        ------
+        ConfigError
+        """
+        from .errors import ConfigError
+
+        unknown = sorted(set(self.pieces) - set(PIECES))
+        if not self.pieces or unknown:
+            raise ConfigError(f"--pieces: expected some of {', '.join(PIECES)}, got {', '.join(sorted(self.pieces)) or 'none'}")
+        named = ",".join(p for p in PIECES if p in self.pieces)
+        if "router" in self.pieces:
+            if self.connect:
+                raise ConfigError(
+                    f"--connect is for a launcher that starts no router (--pieces {named} starts one, and this "
+                    "host's processes connect to it at --listen); to join it to other hosts' routers use --router-connect"
+                )
+        else:
+            if not self.connect:
+                served = " and ".join(p for p in ("world", "agents") if p in self.pieces)
+                raise ConfigError(f"--pieces {named} starts no router: give --connect EP, the router the {served} join")
+            for option, given in (("--listen", self.listen), ("--router-connect", self.router_connect),
+                                  ("--router-config", self.router_config)):  # fmt: skip
+                if given:
+                    raise ConfigError(f"{option} configures this launcher's router, but --pieces {named} starts none "
+                                      "(add router to --pieces, or drop the option)")  # fmt: skip
+        if "agents" not in self.pieces:
+            if self.agent_ids is not None:
+                raise ConfigError(f"--ids names the agents to start, but --pieces {named} starts none")
+            if self.agent_args:
+                raise ConfigError(f"{self.agent_args[0]} is an agents' option, but --pieces {named} starts no agents")
+        elif not self.ids:
+            raise ConfigError("--ids: no agent to start")
+
 
 
 class _Stop:
@@ -400,8 +585,10 @@ class _Stop:
         self.signal = signum
 
 
-def _zenoh_args(connect: str, opts: LaunchOptions) -> list[str]:
-    args = ["--connect", connect]
+def _zenoh_args(connect: Sequence[str], opts: LaunchOptions) -> list[str]:
+    args: list[str] = []
+    for ep in connect:
+        args += ["--connect", ep]
     if opts.zenoh_config:
         args += ["--zenoh-config", opts.zenoh_config]
     for key, value in opts.zenoh_set:
@@ -409,26 +596,54 @@ def _zenoh_args(connect: str, opts: LaunchOptions) -> list[str]:
     return args
 
 
-def launch(opts: LaunchOptions, out: Callable[[str], None] = print, err: Callable[[str], None] | None = None) -> int:
-    """Run a whole swarm: router, world, ``opts.agents`` agents; supervise; end everything.
+def router_command(opts: LaunchOptions) -> list[str]:
+    """``python -m rd2oc_swarm.router`` with the launcher's router options."""
+    cmd = python_module("rd2oc_swarm.router")
+    for ep in opts.listen or [DEFAULT_LISTEN]:
+        cmd += ["--listen", ep]
+    for ep in opts.router_connect:
+        cmd += ["--connect", ep]
+    config = opts.router_config or opts.zenoh_config
+    if config:
+        cmd += ["--zenoh-config", config]
+    return cmd
 
-    The run folder is printed first. Readiness is the world's status reply
-    listing every agent alive. While the run goes on, an agent that exits
-    with a non-zero code is reported (and not restarted). The run ends when
-    the world exits (after its last tick, or a ``stop`` request), or on
-    SIGINT/SIGTERM to the launcher, which asks the world to finish (SIGINT:
-    it runs a final tick and writes the run folder), then ends what is
-    left: agents, then the router, each by SIGINT, SIGTERM, SIGKILL.
+
+def launch(opts: LaunchOptions, out: Callable[[str], None] = print, err: Callable[[str], None] | None = None) -> int:
+    """Run a swarm, or this host's pieces of it; supervise; end everything it started.
+
+    With every piece (the default): router, world, ``opts.agents`` agents.
+    With some (``opts.pieces``), only those: the world and agents connect to
+    this launcher's router, or without one to ``opts.connect``. The run
+    folder is printed first. Readiness is the world's status reply listing
+    every agent this launcher started alive (a launcher with only a router
+    is ready once the router listens). While the run goes on, an agent that
+    exits with a non-zero code is reported (and not restarted). The run ends
+    when the world exits (after its last tick, or a ``stop`` request); a
+    launcher without the world ends when all its agents have ended (the
+    world's final tick ends them), one with only a router when it is
+    signalled. On SIGINT/SIGTERM the launcher asks its world (if any) to
+    finish (SIGINT: it runs a final tick and writes the run folder), then
+    ends what is left of its own children: agents, then the router, each by
+    SIGINT, SIGTERM, SIGKILL.
 
     Returns
     -------
     int
-        0 if the world finished the run and wrote the run folder; 1 if a
-        process failed to start or the world failed; 130 after a signal.
+        0 if the world finished the run and wrote the run folder (without a
+        world here: every agent started here exited 0); 1 if a process
+        failed to start, the world or the router failed, or (without a
+        world) an agent failed; 130 after a signal.
+
+    Raises
+    ------
+    ConfigError
+        From :meth:`LaunchOptions.check`.
     """
-    from . import bus
+    from . import auth, bus
     from .protocol import encode_status_request  # noqa: F401 -- fail early if the protocol is broken
 
+    opts.check()
     err = err or (lambda s: print(s, file=sys.stderr, flush=True))
     run_dir = opts.run_dir
     logs = run_dir / "logs"
@@ -442,41 +657,83 @@ def launch(opts: LaunchOptions, out: Callable[[str], None] = print, err: Callabl
     reported: set[int] = set()
     session = None
     code = 1
+    connect = opts.client_connect
     try:
-        router_cmd = python_module("rd2oc_swarm.router", "--listen", opts.listen)
-        if opts.zenoh_config:
-            router_cmd += ["--zenoh-config", opts.zenoh_config]
-        router = spawn(router_cmd, logs / "router.log")
-        connect = client_endpoint(opts.listen)
-        if not _wait_router(router, logs / "router.log", opts.ready_timeout, stop):
-            err(f"launch: the router did not start on {opts.listen} (see {logs / 'router.log'})")
-            return 1 if stop.signal is None else 130
+        if "router" in opts.pieces:
+            router = spawn(router_command(opts), logs / "router.log")
+            if not _wait_router(router, logs / "router.log", opts.ready_timeout, stop):
+                err(f"launch: the router did not start on {' '.join(opts.listen or [DEFAULT_LISTEN])} "
+                    f"(see {logs / 'router.log'})")  # fmt: skip
+                return 1 if stop.signal is None else 130
         zargs = _zenoh_args(connect, opts)
-        world_cmd = python_module(
-            "world", "--swarm", opts.swarm, "--out", str(run_dir), f"--{opts.mode}",
-            *opts.scenario_args, *zargs, *opts.world_args,
-        )  # fmt: skip
-        world = spawn(world_cmd, logs / "world.log")
-        for i in range(opts.agents):
-            agents[i] = spawn(agent_command(opts.swarm, i, [connect], opts.zenoh_config, opts.zenoh_set),
-                              logs / f"agent-{i}.log")
+        if "world" in opts.pieces:
+            world_cmd = python_module(
+                "world", "--swarm", opts.swarm, "--out", str(run_dir), f"--{opts.mode}",
+                *opts.scenario_args, *zargs, *opts.world_args, *(["--key-file", opts.key_file] if opts.key_file else []),
+            )  # fmt: skip
+            world = spawn(world_cmd, logs / "world.log")
+        keyring = None if opts.key_file is None else auth.Keyring(auth.read_master(opts.key_file), opts.swarm)
+        for i in opts.ids:
+            key_args = []
+            if keyring is not None:
+                key_args = ["--key-file", str(keyring.write_agent_file(run_dir / "keys" / f"agent-{i}.key", i))]
+            agents[i] = spawn(agent_command(opts.swarm, i, connect, opts.zenoh_config, opts.zenoh_set,
+                                            [*opts.agent_args, *key_args]), logs / f"agent-{i}.log")
         _write_pids(run_dir, router, world, agents)
-        conf = bus.zenoh_config("client", connect=[connect], config_file=opts.zenoh_config, overrides=opts.zenoh_set)
-        session = bus.open_with_retry(conf, wait_s=5.0)
+        if world is None and not agents:
+            joined = f", connecting to {', '.join(opts.router_connect)}" if opts.router_connect else ""
+            out(f"router ready on {' '.join(opts.listen or [DEFAULT_LISTEN])}{joined}; no world or agents here")
+            code = _supervise(None, opts, None, router, {}, foreign, reported, stop, out, err)
+            return code
+        conf = bus.zenoh_config("client", connect=connect, config_file=opts.zenoh_config, overrides=opts.zenoh_set)
+        try:
+            session = bus.open_with_retry(conf, wait_s=5.0 if router is not None else opts.ready_timeout)
+        except bus.BusError as exc:
+            err(f"launch: cannot reach the router at {' '.join(connect)}: {exc}")
+            return 1
         status = _wait_ready(session, opts, world, agents, stop, err, reported)
         if status is None:
             code = 130 if stop.signal is not None else 1
             return code
-        out(f"swarm {opts.swarm!r} ready: {opts.agents} agents, {opts.mode}, router {opts.listen}, world pid {world.pid}")
-        code = _supervise(session, opts, world, agents, foreign, reported, stop, out, err)
+        out(_ready_line(opts, status, world, connect))
+        code = _supervise(session, opts, world, router, agents, foreign, reported, stop, out, err)
         return code
     finally:
         if session is not None:
             with contextlib.suppress(Exception):
                 session.close()
         _shutdown(world, agents, foreign, router, err, graceful=code == 0)
+        if opts.key_file is not None:  # the run folder keeps no key once the agents are gone
+            for i in agents:
+                (run_dir / "keys" / f"agent-{i}.key").unlink(missing_ok=True)
+            with contextlib.suppress(OSError):  # left if the world still holds keys there
+                (run_dir / "keys").rmdir()
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def _ready_line(opts: LaunchOptions, status: dict[str, Any], world: subprocess.Popen | None,
+                connect: Sequence[str]) -> str:
+    """``swarm 'NAME' ready: 8 agents, lockstep, router tcp/127.0.0.1:7447, world pid 12345`` (or this host's share)."""
+    if "agents" not in opts.pieces:
+        team = "no agents here"
+    elif opts.agent_ids is None:
+        team = f"{len(opts.ids)} agents"
+    else:
+        team = f"{len(opts.ids)} agents (ids {format_ids(opts.ids)})"
+    if "router" in opts.pieces:
+        via = f"router {opts.listen[0] if opts.listen else DEFAULT_LISTEN}"
+        if opts.router_connect:
+            via += f" joined to {', '.join(opts.router_connect)}"
+    else:
+        via = f"via router {', '.join(connect)}"
+    if world is not None:
+        who = f"world pid {world.pid}"
+    elif status.get("world_pid") is None:
+        who = "the run has ended already"
+    else:
+        who = f"world pid {status['world_pid']} (not started here)"
+    return f"swarm {opts.swarm!r} ready: {team}, {status.get('mode', opts.mode)}, {via}, {who}"
 
 
 def _wait_router(router: subprocess.Popen, log_path: Path, timeout: float, stop: _Stop) -> bool:
@@ -495,39 +752,62 @@ def _wait_router(router: subprocess.Popen, log_path: Path, timeout: float, stop:
     return False
 
 
-def _write_pids(run_dir: Path, router: subprocess.Popen, world: subprocess.Popen, agents: dict[int, subprocess.Popen]) -> None:
+def _write_pids(run_dir: Path, router: subprocess.Popen | None, world: subprocess.Popen | None,
+                agents: dict[int, subprocess.Popen]) -> None:
     from .records import write_json
 
     write_json(run_dir / "pids.json", {
-        "launcher": os.getpid(), "router": router.pid, "world": world.pid,
+        "launcher": os.getpid(), "router": router.pid if router else None, "world": world.pid if world else None,
         "agents": {str(i): p.pid for i, p in agents.items()},
     })  # fmt: skip
 
 
-def _wait_ready(session: Any, opts: LaunchOptions, world: subprocess.Popen, agents: dict[int, subprocess.Popen],
-                stop: _Stop, err: Callable[[str], None], reported: set[int]) -> dict[str, Any] | None:
-    """Wait for a status reply listing every agent still running as alive (or the run started)."""
+def _wait_ready(session: Any, opts: LaunchOptions, world: subprocess.Popen | None,
+                agents: dict[int, subprocess.Popen], stop: _Stop, err: Callable[[str], None],
+                reported: set[int]) -> dict[str, Any] | None:
+    """Wait for a status reply listing every agent started here and still running as alive.
+
+    With the world here, a run already started (some agents elsewhere, or
+    late) also counts as ready; without it, a run that is ending does. A run
+    that ended before any reply (a short one: the world exited 0 with its
+    run folder written, or, without the world here, every agent exited 0
+    after the final tick) counts too: the reply is then a stand-in with
+    ``phase`` ``finished`` and no agents.
+    """
+    finished = {"phase": "finished", "mode": opts.mode, "world_pid": world.pid if world else None, "agents": []}
     deadline = time.monotonic() + opts.ready_timeout
+    answered = False
     while time.monotonic() < deadline and stop.signal is None:
-        if world.poll() is not None:
+        if world is not None and world.poll() is not None:
+            if world.returncode == 0 and (opts.run_dir / "metrics.json").is_file():
+                return finished
             err(f"launch: the world exited with code {world.returncode} before the swarm was ready "
                 f"(see {opts.run_dir / 'logs' / 'world.log'})")
             return None
         for i, p in agents.items():
             if i not in reported and p.poll() is not None:
                 reported.add(i)
-                err(f"launch: agent {i} (pid {p.pid}) exited with code {p.returncode} before joining; not restarted")
+                if p.returncode != 0:  # exit 0: it got its final state (or lost the world), it did join
+                    err(f"launch: agent {i} (pid {p.pid}) exited with code {p.returncode} before joining; not restarted")
+        if world is None and agents and len(reported) == len(agents):
+            if all(p.returncode == 0 for p in agents.values()):
+                return finished
+            err(f"launch: every agent started here exited before the swarm was ready (see {opts.run_dir / 'logs'})")
+            return None
         try:
             status = query_status(session, opts.swarm, timeout=1.0)
         except AdminError:
             time.sleep(0.1)
             continue
+        answered = True
         alive = {a["id"] for a in status["agents"] if a["alive"]}
-        if set(agents) - reported <= alive or status.get("phase") in ("running", "finishing", "finished"):
+        ending = ("running", "finishing", "finished") if world is not None else ("finishing", "finished")
+        if set(agents) - reported <= alive or status.get("phase") in ending:
             return status
         time.sleep(0.1)
     if stop.signal is None:
-        err(f"launch: the swarm was not ready within {opts.ready_timeout:g} s (see {opts.run_dir / 'logs'})")
+        why = "" if answered or world is not None else f": no world of swarm {opts.swarm!r} answered"
+        err(f"launch: the swarm was not ready within {opts.ready_timeout:g} s{why} (see {opts.run_dir / 'logs'})")
     return None
 
 
@@ -543,28 +823,39 @@ def _summary(run_dir: Path) -> str:
         return f"run finished; written to {run_dir} (metrics unreadable: {exc})"
 
 
-def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen, agents: dict[int, subprocess.Popen],
-               foreign: dict[int, int], reported: set[int], stop: _Stop,
+def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen | None, router: subprocess.Popen | None,
+               agents: dict[int, subprocess.Popen], foreign: dict[int, int], reported: set[int], stop: _Stop,
                out: Callable[[str], None], err: Callable[[str], None]) -> int:
     next_status = time.monotonic()
     foreign_alive: dict[int, bool] = {}
     while True:
         if stop.signal is not None:
-            err(f"launch: {signal.Signals(stop.signal).name}: stopping the swarm")
+            err(f"launch: {signal.Signals(stop.signal).name}: stopping the swarm" if world is not None
+                else f"launch: {signal.Signals(stop.signal).name}: stopping what this launcher started")  # fmt: skip
             return 130
         for i, p in agents.items():
             if i not in reported and p.poll() is not None:
                 reported.add(i)
                 if p.returncode != 0:
                     err(f"launch: agent {i} (pid {p.pid}) crashed: exit code {p.returncode}; not restarted")
-        if world.poll() is not None:
-            rc = world.returncode
-            if rc == 0 and (opts.run_dir / "metrics.json").is_file():
-                out(_summary(opts.run_dir))
-                return 0
-            err(f"launch: the world exited with code {rc} (see {opts.run_dir / 'logs' / 'world.log'})")
+        if world is not None:
+            if world.poll() is not None:
+                rc = world.returncode
+                if rc == 0 and (opts.run_dir / "metrics.json").is_file():
+                    out(_summary(opts.run_dir))
+                    return 0
+                err(f"launch: the world exited with code {rc} (see {opts.run_dir / 'logs' / 'world.log'})")
+                return 1
+        elif agents and all(p.poll() is not None for p in agents.values()):
+            codes = {i: p.returncode for i, p in agents.items()}
+            failed = sorted(i for i, c in codes.items() if c != 0)
+            out(f"agents {format_ids(codes)} ended" + (f"; failed: {format_ids(failed)}" if failed else ", all with exit code 0")
+                + f" (logs in {opts.run_dir / 'logs'})")  # fmt: skip
+            return 1 if failed else 0
+        if router is not None and router.poll() is not None:
+            err(f"launch: the router exited with code {router.returncode} (see {opts.run_dir / 'logs' / 'router.log'})")
             return 1
-        if time.monotonic() >= next_status:
+        if world is not None and time.monotonic() >= next_status:
             next_status = time.monotonic() + 1.0
             try:
                 status = query_status(session, opts.swarm, timeout=0.5)

@@ -23,6 +23,15 @@ and builds the message. Every decoder raises
 :class:`~rd2oc_swarm.errors.ProtocolError` and only it on any bad input, so a
 receiver can drop and count with one ``except ProtocolError``.
 
+Signed messages
+---------------
+In the secure profile a state, control, setup query or setup reply travels
+inside a signed envelope (:func:`encode_signed`, :func:`decode_signed`):
+``{"schema", "swarm", "id", "body", "mac"}``, ``body`` being the message's
+own payload and ``mac`` its HMAC-SHA256 with agent ``id``'s key
+(:mod:`rd2oc_swarm.auth`). A receiver with a key opens the envelope, then
+decodes ``body`` as usual; a receiver without one refuses envelopes.
+
 Key policy: a missing key is an error; an unknown extra key is ignored (so a
 newer sender can add optional fields without breaking older receivers). A
 change that alters the meaning or type of an existing field bumps
@@ -39,12 +48,14 @@ from typing import Any, TypeVar
 import msgpack
 import numpy as np
 
+from . import auth
+from .coverage.inbox import inbox_from_wire, inbox_to_wire
 from .coverage.ledger import LedgerDelta
 from .errors import ProtocolError
 from .keys import MAX_AGENT_ID, validate_agent_id, validate_swarm
 
 #: Version of the message schema this module reads and writes.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: Array dtypes that exist on the wire (little-endian float64 and int64).
 DTYPES = ("<f8", "<i8")
 
@@ -250,8 +261,8 @@ def _envelope(swarm: str, body: dict) -> bytes:
     return _pack({"schema": SCHEMA_VERSION, "swarm": swarm, **body})
 
 
-def _unpack(payload: object, what: str, swarm: str, allow_empty: bool = False) -> dict:
-    """Unpack a payload into a map, checking size, schema version and swarm."""
+def _unpack(payload: object, what: str, swarm: str, allow_empty: bool = False, signed: bool = False) -> dict:
+    """Unpack a payload into a map, checking size, schema version and swarm (``signed``: a signed envelope)."""
     if isinstance(payload, (bytearray, memoryview)):
         payload = bytes(payload)
     if not isinstance(payload, bytes):
@@ -272,6 +283,8 @@ def _unpack(payload: object, what: str, swarm: str, allow_empty: bool = False) -
     got = _get(obj, "swarm", what)
     if got != swarm:
         raise ProtocolError(f"{what}.swarm: expected swarm {swarm!r}, got {got!r:.80}")
+    if not signed and "mac" in obj and "body" in obj:
+        raise ProtocolError(f"{what}: a signed message, but this receiver has no key (start it with --key-file)")
     return obj
 
 
@@ -314,6 +327,12 @@ def _decode_delta(obj: object, name: str, n_samples: int | None) -> LedgerDelta:
         raise ProtocolError(f"{name}: {exc}") from None
 
 
+def _origin(delta: LedgerDelta, sender: int, name: str) -> None:
+    """A delta travels as its sender's: its origin must be the sender (or unknown, None)."""
+    if delta.origin is not None and delta.origin != sender:
+        raise ProtocolError(f"{name}: a delta made by agent {delta.origin}, sent as agent {sender}'s")
+
+
 def _delta(value: object, name: str) -> LedgerDelta:
     if not isinstance(value, LedgerDelta):
         raise ProtocolError(f"{name}: expected a LedgerDelta, got {type(value).__name__}")
@@ -338,6 +357,7 @@ class InboxEntry:
     def __post_init__(self) -> None:
         object.__setattr__(self, "sender", _agent_id(self.sender, "inbox.from"))
         _delta(self.delta, "inbox.delta")
+        _origin(self.delta, self.sender, "inbox.delta.origin")
 
 
 def _inbox(value: object) -> tuple[InboxEntry, ...]:
@@ -411,6 +431,12 @@ class StateMsg:
         return [e.delta for e in self.inbox]
 
 
+def encode_inbox(inbox: Sequence[InboxEntry]) -> dict:
+    """The wire form of a state's inbox: one flat map (:mod:`rd2oc_swarm.coverage.inbox`)."""
+    n_samples = inbox[0].delta.n_samples if inbox else 0
+    return inbox_to_wire([e.sender for e in inbox], [e.delta for e in inbox], n_samples)
+
+
 def encode_state(msg: StateMsg) -> bytes:
     """The msgpack payload of a :class:`StateMsg`."""
     return _envelope(
@@ -421,7 +447,7 @@ def encode_state(msg: StateMsg) -> bytes:
             "t": msg.t,
             "x": _array_to_wire(msg.x),
             "v": _array_to_wire(msg.v),
-            "inbox": [{"from": e.sender, "delta": e.delta.to_wire()} for e in msg.inbox],
+            "inbox": encode_inbox(msg.inbox),
             "final": msg.final,
         },
     )
@@ -463,21 +489,19 @@ def decode_state(
         x = _wire_float_array(_get(obj, "x", what), "state.x", shape, (MAX_DIM,))
         v = _wire_float_array(_get(obj, "v", what), "state.v", shape, (MAX_DIM,))
         raw_inbox = _get(obj, "inbox", what)
-        if not isinstance(raw_inbox, list):
-            raise ProtocolError(f"state.inbox: expected a list, got {type(raw_inbox).__name__}")
-        if len(raw_inbox) > MAX_INBOX:
-            raise ProtocolError(f"state.inbox: {len(raw_inbox)} entries, at most {MAX_INBOX} accepted")
-        entries = []
-        previous = -1
-        for i, item in enumerate(raw_inbox):
-            where = f"state.inbox[{i}]"
-            if not isinstance(item, dict):
-                raise ProtocolError(f"{where}: expected a map, got {type(item).__name__}")
-            sender = _agent_id(_get(item, "from", where), f"{where}.from")
-            if sender <= previous:
-                raise ProtocolError(f"{where}.from: senders must be strictly increasing, got {previous} then {sender}")
-            previous = sender
-            entries.append(InboxEntry(sender, _decode_delta(_get(item, "delta", where), f"{where}.delta", n_samples)))
+        if n_samples is None:  # a watcher: the inbox's own number of samples
+            own = raw_inbox.get("n") if isinstance(raw_inbox, dict) else None
+            expect = own if isinstance(own, int) and not isinstance(own, bool) else -1
+        else:
+            expect = n_samples
+        try:
+            heard = inbox_from_wire(raw_inbox, expect, MAX_INBOX)
+        except ProtocolError as exc:
+            raise ProtocolError(f"state.{exc}") from None
+        for sender, _ in heard:
+            if sender > MAX_AGENT_ID:
+                raise ProtocolError(f"state.inbox: sender {sender} is not an agent id in [0, {MAX_AGENT_ID}]")
+        entries = [InboxEntry(sender, delta) for sender, delta in heard]
         return StateMsg(
             swarm=swarm,
             id=mid,
@@ -512,6 +536,13 @@ class ControlMsg:
         The agent has consumed its whole capacity.
     pid : int
         The agent's process id (for status and kill).
+    rejected : int
+        State messages the agent has rejected so far (failed validation or
+        their MAC); optional on the wire (0 when absent).
+    known : float or None
+        Mass the agent believes the team has consumed, ``sum(beta0 -
+        belief)``, in the target's weight unit; optional on the wire (None
+        when absent).
     """
 
     swarm: str
@@ -521,6 +552,8 @@ class ControlMsg:
     delta: LedgerDelta
     done: bool = False
     pid: int = 0
+    rejected: int = 0
+    known: float | None = None
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -531,8 +564,12 @@ class ControlMsg:
         if self.u.shape[0] == 0:
             raise ProtocolError("u: expected at least one coordinate, got shape (0,)")
         _delta(self.delta, "delta")
+        _origin(self.delta, self.id, "delta.origin")
         s(self, "done", _bool(self.done, "done"))
         s(self, "pid", _int(self.pid, "pid", 0, MAX_PID))
+        s(self, "rejected", _int(self.rejected, "rejected", 0, MAX_COUNT))
+        if self.known is not None:
+            s(self, "known", _float(self.known, "known", 0.0))
 
     @property
     def agent_id(self) -> int:
@@ -542,17 +579,18 @@ class ControlMsg:
 
 def encode_control(msg: ControlMsg) -> bytes:
     """The msgpack payload of a :class:`ControlMsg`."""
-    return _envelope(
-        msg.swarm,
-        {
-            "id": msg.id,
-            "tick": msg.tick,
-            "u": _array_to_wire(msg.u),
-            "delta": msg.delta.to_wire(),
-            "done": msg.done,
-            "pid": msg.pid,
-        },
-    )
+    body = {
+        "id": msg.id,
+        "tick": msg.tick,
+        "u": _array_to_wire(msg.u),
+        "delta": msg.delta.to_wire(),
+        "done": msg.done,
+        "pid": msg.pid,
+        "rejected": msg.rejected,
+    }
+    if msg.known is not None:
+        body["known"] = msg.known
+    return _envelope(msg.swarm, body)
 
 
 def decode_control(
@@ -604,6 +642,8 @@ def decode_control(
             delta=_decode_delta(_get(obj, "delta", what), "control.delta", n_samples),
             done=_bool(_get(obj, "done", what), "control.done"),
             pid=_int(_get(obj, "pid", what), "control.pid", 0, MAX_PID),
+            rejected=_int(obj.get("rejected", 0), "control.rejected", 0, MAX_COUNT),
+            known=None if obj.get("known") is None else _float(obj["known"], "control.known", 0.0),
         )
 
     return _guard("control", run)
@@ -766,6 +806,80 @@ def decode_setup_request(payload: bytes, swarm: str) -> int:
     return _guard("setup request", lambda: _agent_id(_get(_unpack(payload, "setup request", swarm), "id", "setup request"), "setup request.id"))
 
 
+# ------------------------------------------------------------ signed envelopes
+def encode_signed(body: bytes, kind: str, swarm: str, agent_id: int, key: bytes) -> bytes:
+    """Wrap a message's payload in a signed envelope: ``{"schema", "swarm", "id", "body", "mac"}``.
+
+    Parameters
+    ----------
+    body : bytes
+        The message's own payload (e.g. :func:`encode_state`'s), carried as is.
+    kind : str
+        What ``body`` is, one of :data:`rd2oc_swarm.auth.KINDS`; part of the MAC input.
+    swarm : str
+    agent_id : int
+        The agent whose key signs it (for a state: the agent it is for).
+    key : bytes
+        That agent's key (:func:`rd2oc_swarm.auth.agent_key`).
+    """
+    return _envelope(validate_swarm(swarm), {"id": validate_agent_id(agent_id), "body": bytes(body),
+                                            "mac": auth.mac(key, kind, body)})
+
+
+def decode_signed(payload: bytes, kind: str, swarm: str, key_for: Callable[[int], bytes],
+                  agent_id: int | None = None) -> tuple[int, bytes]:
+    """Open a signed envelope: check it, verify its MAC, return ``(agent id, body)``.
+
+    Parameters
+    ----------
+    payload : bytes
+    kind : str
+        The kind the receiver expects (:data:`rd2oc_swarm.auth.KINDS`).
+    swarm : str
+    key_for : callable
+        Agent id -> that agent's key (the world: its keyring; an agent: its own key).
+    agent_id : int or None
+        The agent it must be signed for (the id in the key expression, or
+        the receiver's own); None: any (the envelope's ``id`` picks the key).
+
+    Returns
+    -------
+    agent_id : int
+        The envelope's ``id``; the body must then be decoded for this agent.
+    body : bytes
+        The message's payload, to decode with its own decoder.
+
+    Raises
+    ------
+    ProtocolError
+        Not an envelope (an unsigned message included), another swarm or
+        agent, or a MAC that does not verify; and only it.
+    """
+    _check_args(swarm, agent_id)
+    if kind not in auth.KINDS:
+        raise ValueError(f"kind: expected one of {list(auth.KINDS)}, got {kind!r}")
+    what = f"signed {kind}"
+
+    def run() -> tuple[int, bytes]:
+        obj = _unpack(payload, what, swarm, signed=True)
+        if "mac" not in obj or "body" not in obj:
+            raise ProtocolError(f"{what}: an unsigned message (no 'body' and 'mac'); this receiver accepts signed messages only")
+        mid = _agent_id(_get(obj, "id", what), f"{what}.id")
+        if agent_id is not None and mid != agent_id:
+            raise ProtocolError(f"{what}.id: expected agent {agent_id}, got {mid}")
+        body, tag = obj["body"], obj["mac"]
+        if not isinstance(body, bytes):
+            raise ProtocolError(f"{what}.body: expected bytes, got {type(body).__name__}")
+        if not isinstance(tag, bytes) or len(tag) != auth.MAC_BYTES:
+            raise ProtocolError(f"{what}.mac: expected {auth.MAC_BYTES} bytes, got "
+                                f"{len(tag) if isinstance(tag, bytes) else type(tag).__name__}")
+        if not auth.verify(key_for(mid), kind, body, tag):
+            raise ProtocolError(f"{what}: the MAC does not verify with agent {mid}'s key (forged, or signed with another key)")
+        return mid, body
+
+    return _guard(what, run)
+
+
 # ------------------------------------------------------------ admin
 @dataclass(frozen=True)
 class AgentStatus:
@@ -782,6 +896,9 @@ class AgentStatus:
         Ticks it failed to answer in time.
     x : ndarray, shape=[n], or None
         Its latest position (ambient coordinates, length unit).
+    rejected : int
+        State messages the agent reported it rejected (its latest control's
+        ``rejected``; optional on the wire, 0 when absent).
     """
 
     id: int
@@ -789,6 +906,7 @@ class AgentStatus:
     alive: bool
     misses: int = 0
     x: np.ndarray | None = None
+    rejected: int = 0
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -797,10 +915,12 @@ class AgentStatus:
         s(self, "alive", _bool(self.alive, "agents.alive"))
         s(self, "misses", _int(self.misses, "agents.misses", 0, MAX_COUNT))
         s(self, "x", _opt(self.x, lambda x: _float_array(x, "agents.x", (None,), (MAX_DIM,))))
+        s(self, "rejected", _int(self.rejected, "agents.rejected", 0, MAX_COUNT))
 
     def as_dict(self) -> dict:
         """JSON-ready form (``x`` as a list or None)."""
-        return {"id": self.id, "pid": self.pid, "alive": self.alive, "misses": self.misses, "x": None if self.x is None else self.x.tolist()}
+        return {"id": self.id, "pid": self.pid, "alive": self.alive, "misses": self.misses,
+                "x": None if self.x is None else self.x.tolist(), "rejected": self.rejected}
 
 
 @dataclass(frozen=True)
@@ -919,6 +1039,7 @@ def decode_status_reply(payload: bytes, swarm: str) -> StatusReply:
                     alive=_get(a, "alive", where),
                     misses=_get(a, "misses", where),
                     x=None if x is None else _wire_float_array(x, f"{where}.x", (None,), (MAX_DIM,)),
+                    rejected=a.get("rejected", 0),
                 )
             )
         return StatusReply(
@@ -1109,5 +1230,5 @@ __all__ = [
     "encode_status_reply", "decode_status_reply", "encode_add_request", "decode_add_request",
     "encode_add_reply", "decode_add_reply", "encode_kill_request", "decode_kill_request",
     "encode_kill_reply", "decode_kill_reply", "encode_stop_request", "decode_stop_request",
-    "encode_stop_reply", "decode_stop_reply", "encode_error", "decode_error",
+    "encode_stop_reply", "decode_stop_reply", "encode_error", "decode_error", "encode_signed", "decode_signed",
 ]  # fmt: skip

@@ -2,9 +2,11 @@
 
 :func:`add_swarm_commands` adds them to the main parser's subparsers; each
 sets ``handler`` to a function ``(args, rest) -> int`` (the exit code), as
-the other subcommands do. ``launch`` runs the whole swarm as child processes
+the other subcommands do. ``launch`` runs the whole swarm as child processes,
+or with ``--pieces`` one host's share of it
 (:func:`rd2oc_swarm.launcher.launch`); the others talk to a running swarm's
-world over zenoh, from any terminal. docs/swarm.md is the user's guide.
+world over zenoh, from any terminal. docs/swarm.md and docs/deploy.md are
+the user's guides.
 
 Exit codes: 0 success; 1 no world answered, or it refused the request; 2 bad
 arguments; ``launch``: 1 if a process failed, 130 after Ctrl-C (the run
@@ -64,36 +66,71 @@ def _agent_id(text: str) -> int:
 
 
 # ----------------------------------------------------------------- launch
+def _agent_args(args: argparse.Namespace, pieces: frozenset[str]) -> list[str]:
+    """The options this launcher passes to each agent it starts."""
+    from .launcher import AGENT_NICE
+
+    out = [] if args.world_timeout is None else ["--world-timeout", str(args.world_timeout)]
+    nice = args.agent_nice
+    if nice is None:
+        nice = AGENT_NICE if {"world", "agents"} <= set(pieces) else 0
+    if nice:
+        out += ["--nice", str(nice)]
+    return out
+
+
 def _launch(args: argparse.Namespace, rest: list[str]) -> int:
     from .errors import Rd2ocError
     from .keys import validate_swarm
-    from .launcher import LaunchOptions, launch, scenario_argv, scenario_from_args
+    from .launcher import PIECES, LaunchOptions, launch, router_listen, scenario_argv, scenario_from_args
     from .records import check_out_dir
 
+    pieces = args.pieces or frozenset(PIECES)
     try:
         validate_swarm(args.swarm, "--swarm")
         scenario = scenario_from_args(args)
         scenario.build_manifold()
-        out = args.out or str(Path("runs") / f"launch-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-        run_dir = check_out_dir(out)
-        run_dir.mkdir(parents=True, exist_ok=True)
+        if "router" in pieces:
+            listen = router_listen(args.listen or [], args.router_config or args.zenoh_config)
+        else:
+            listen = list(args.listen or [])
+        world_args = ["--tick-timeout", str(args.tick_timeout)]
+        if args.no_plot:
+            world_args.append("--no-plot")
+        share = "" if pieces == set(PIECES) else "-" + "+".join(p for p in PIECES if p in pieces)
+        out = args.out or str(Path("runs") / f"launch-{scenario.name}{share}-{time.strftime('%Y%m%d-%H%M%S')}")
+        opts = LaunchOptions(
+            scenario_args=scenario_argv(args),
+            agents=scenario.agents,
+            swarm=args.swarm,
+            listen=listen,
+            run_dir=check_out_dir(out).resolve(),
+            mode=args.mode,
+            zenoh_config=args.zenoh_config,
+            zenoh_set=list(args.zenoh_set or ()),
+            ready_timeout=args.ready_timeout,
+            world_args=world_args,
+            pieces=pieces,
+            agent_ids=args.ids,
+            connect=list(args.connect or ()),
+            router_connect=list(args.router_connect or ()),
+            router_config=args.router_config,
+            agent_args=_agent_args(args, pieces),
+            key_file=None if args.key_file is None else str(Path(args.key_file).resolve()),
+        )
+        opts.check()
+        from .auth import read_master
+        from .bus import zenoh_config
+
+        # refuse bad zenoh files (a missing TLS file included) and a bad master key before starting anything
+        zenoh_config("client", config_file=opts.zenoh_config, overrides=opts.zenoh_set)
+        if "router" in opts.pieces and (opts.router_config or opts.zenoh_config):
+            zenoh_config("router", config_file=opts.router_config or opts.zenoh_config)
+        if opts.key_file is not None:
+            read_master(opts.key_file)
+        opts.run_dir.mkdir(parents=True, exist_ok=True)
     except (Rd2ocError, ValueError) as exc:
         return _fail("launch", exc)
-    world_args = ["--tick-timeout", str(args.tick_timeout)]
-    if args.no_plot:
-        world_args.append("--no-plot")
-    opts = LaunchOptions(
-        scenario_args=scenario_argv(args),
-        agents=scenario.agents,
-        swarm=args.swarm,
-        listen=args.listen,
-        run_dir=run_dir.resolve(),
-        mode=args.mode,
-        zenoh_config=args.zenoh_config,
-        zenoh_set=list(args.zenoh_set or ()),
-        ready_timeout=args.ready_timeout,
-        world_args=world_args,
-    )
     return launch(opts, out=lambda s: print(s, flush=True))
 
 
@@ -210,13 +247,33 @@ def add_swarm_commands(subparsers: Any) -> None:
         What ``ArgumentParser.add_subparsers`` returned.
     """
     from .bus import DEFAULT_ENDPOINT, parse_override
-    from .launcher import add_scenario_arguments, seconds
+    from .argtypes import niceness
+    from .launcher import AGENT_NICE, add_scenario_arguments, parse_ids, parse_pieces, seconds
 
-    p = subparsers.add_parser("launch", help="run a distributed swarm: router, world, N agents as processes")
+    p = subparsers.add_parser("launch", help="run a distributed swarm (router, world, N agents as processes), or one host's share of it")
     add_scenario_arguments(p)
     _swarm_arg(p)
-    p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="EP", help=f"the router's endpoint (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 configuration for every process")
+    hosts = p.add_argument_group("pieces (one host's share of a swarm spanning several; docs/deploy.md)")
+    hosts.add_argument("--pieces", type=parse_pieces, default=None, metavar="LIST",
+                       help="what to start here: a comma-separated subset of router,world,agents (default: all three)")
+    hosts.add_argument("--ids", type=parse_ids, default=None, metavar="IDS",
+                       help="the agent ids to start here: A-B, 3,4,7 or 0-3,7 (default: 0 .. agents-1)")
+    hosts.add_argument("--connect", action="append", default=None, metavar="EP",
+                       help="without the router piece: the router the world and agents connect to, repeatable")
+    hosts.add_argument("--router-connect", action="append", default=None, metavar="EP",
+                       help="the routers of other hosts that this launcher's router connects to, repeatable")
+    hosts.add_argument("--router-config", default=None, metavar="FILE",
+                       help="zenoh JSON5 configuration of the router (default: --zenoh-config), e.g. deploy/hosts/*.json5")
+    hosts.add_argument("--agent-nice", type=niceness, default=None, metavar="N",
+                       help=f"nice value (0-19) added to the agents this launcher starts (default {AGENT_NICE} when it "
+                            "also starts the world, so that the world, the clock, gets the CPU first; else 0)")
+    hosts.add_argument("--world-timeout", type=seconds, default=None, metavar="S",
+                       help="agents: seconds to wait for a world that went away (a network cut) before exiting (default 10)")
+    p.add_argument("--listen", action="append", default=None, metavar="EP",
+                   help=f"the router's endpoint, repeatable; this host's processes connect to the first "
+                        f"(default: the router config's, else {DEFAULT_ENDPOINT})")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="zenoh JSON5 configuration for every process (the router's too, unless --router-config)")
     p.add_argument("--zenoh-set", action="append", default=None, type=parse_override, metavar="KEY=JSON5",
                    help="set one zenoh option in the world and agents, repeatable")
     p.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
@@ -230,6 +287,9 @@ def add_swarm_commands(subparsers: Any) -> None:
     p.add_argument("--ready-timeout", type=seconds, default=60.0, metavar="S",
                    help="seconds to wait for the world and every agent to be up (default 60)")
     p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
+    p.add_argument("--key-file", metavar="FILE", default=None,
+                   help="secure profile: the swarm's master key (rd2oc-swarm keys new FILE); the world signs with it, "
+                        "each agent gets its own key file in the run folder's keys/ (default: unsigned messages)")
     p.set_defaults(handler=_launch)
 
     p = subparsers.add_parser("status", help="ask a running swarm's world for its status")

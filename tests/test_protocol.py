@@ -47,6 +47,11 @@ def deltas(draw: st.DrawFn, n_samples: int = N_SAMPLES) -> LedgerDelta:
     return ledger.delta()
 
 
+def sent_by(sender: int, delta: LedgerDelta) -> LedgerDelta:
+    """``delta`` as agent ``sender`` sent it (an inbox entry's delta has its sender as origin)."""
+    return LedgerDelta(delta.n_samples, delta.agents, sender, delta.held)
+
+
 @st.composite
 def states(draw: st.DrawFn) -> P.StateMsg:
     n = draw(dims)
@@ -58,19 +63,21 @@ def states(draw: st.DrawFn) -> P.StateMsg:
         t=draw(nonneg),
         x=draw(vectors(n)),
         v=draw(vectors(n)),
-        inbox=[(s, draw(deltas())) for s in senders],
+        inbox=[(s, sent_by(s, draw(deltas()))) for s in senders],
         final=draw(st.booleans()),
     )
 
 
 @st.composite
 def controls(draw: st.DrawFn) -> P.ControlMsg:
+    sender = draw(ids)
     return P.ControlMsg(
         swarm=draw(swarms),
-        id=draw(ids),
+        id=sender,
         tick=draw(ticks),
         u=draw(vectors(draw(dims))),
-        delta=draw(deltas()),
+        delta=sent_by(sender, draw(deltas())),
+        known=draw(st.none() | nonneg),
         done=draw(st.booleans()),
         pid=draw(st.integers(0, P.MAX_PID)),
     )
@@ -137,7 +144,8 @@ def same_state(a: P.StateMsg, b: P.StateMsg) -> bool:
 
 def same_control(a: P.ControlMsg, b: P.ControlMsg) -> bool:
     return (
-        (a.swarm, a.id, a.tick, a.done, a.pid) == (b.swarm, b.id, b.tick, b.done, b.pid)
+        (a.swarm, a.id, a.tick, a.done, a.pid, a.rejected, a.known)
+        == (b.swarm, b.id, b.tick, b.done, b.pid, b.rejected, b.known)
         and same_array(a.u, b.u)
         and a.delta.to_wire() == b.delta.to_wire()
     )
@@ -241,7 +249,7 @@ def base_state() -> P.StateMsg:
 def base_control() -> P.ControlMsg:
     ledger = Ledger(2, np.full(N_SAMPLES, 1.0 / N_SAMPLES))
     ledger.record(np.array([0, 9]), np.array([0.001, 0.002]))
-    return P.ControlMsg(SWARM, 2, 5, [0.0, 0.0, 0.3], ledger.delta(), False, 4242)
+    return P.ControlMsg(SWARM, 2, 5, [0.0, 0.0, 0.3], ledger.delta(), False, 4242, known=0.003)
 
 
 def base_setup() -> P.SetupMsg:
@@ -364,6 +372,10 @@ def test_one_field_replaced_by_anything_raises_only_protocol_error(name: str, da
     only_protocol_error(decode, bad)
 
 
+#: Optional fields: a control's and a status agent's count of rejected states (absent: 0), a control's ``known``.
+OPTIONAL_KEYS = ("rejected", "known")
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_every_missing_key_is_refused(name: str) -> None:
     decode, payload = DECODERS[name]
@@ -371,6 +383,8 @@ def test_every_missing_key_is_refused(name: str) -> None:
     for path in paths(obj):
         if isinstance(path[-1], int) or (path[0] == "scenario" and len(path) > 1):
             continue  # list positions, and the scenario's own keys (opaque to the protocol)
+        if path[-1] in OPTIONAL_KEYS:
+            continue
         bad = msgpack.packb(removed(obj, path), use_bin_type=True)
         assert only_protocol_error(decode, bad), f"{name}: accepted without {path}"
 
@@ -386,7 +400,10 @@ def test_unknown_extra_keys_are_ignored(name: str) -> None:
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize(
     ("field", "value", "match"),
-    [("schema", 2, "schema version 1"), ("schema", "1", "schema version 1"), ("swarm", "other", "expected swarm 'demo'")],
+    [("schema", P.SCHEMA_VERSION - 1, f"schema version {P.SCHEMA_VERSION}"),
+     ("schema", P.SCHEMA_VERSION + 1, f"schema version {P.SCHEMA_VERSION}"),
+     ("schema", str(P.SCHEMA_VERSION), f"schema version {P.SCHEMA_VERSION}"),
+     ("swarm", "other", "expected swarm 'demo'")],
 )
 def test_wrong_schema_or_swarm_is_refused(name: str, field: str, value: object, match: str) -> None:
     decode, payload = DECODERS[name]
@@ -455,10 +472,21 @@ def decode_state_obj(obj: dict, **kw) -> P.StateMsg:
         (("x",), [1.0, True, 0.0], "state.x: expected numbers, found bool"),
         (("x",), [1.0, 2.0], r"state.x: expected shape \(3,\)"),
         (("x",), "1,2,3", "state.x: expected an array map"),
-        (("inbox",), {}, "state.inbox: expected a list"),
-        (("inbox", 0, "from"), -1, r"state.inbox\[0\].from"),
-        (("inbox", 0, "delta", "n"), N_SAMPLES + 1, r"state.inbox\[0\].delta: ledger delta: n"),
-        (("inbox", 0, "delta", "agents", 0, "val", "data"), struct.pack("<2d", 0.001, math.nan), "not finite"),
+        (("inbox",), {}, "state.inbox: expected keys"),
+        (("inbox",), [], "state.inbox: expected a map"),
+        (("inbox", "n"), N_SAMPLES + 1, f"state.inbox.n: the inbox is for {N_SAMPLES + 1} samples, this ledger has {N_SAMPLES}"),
+        (("inbox", "senders", "dtype"), "<f8", r"state.inbox.senders.dtype: expected one of \['<i8'\]"),
+        (("inbox", "senders", "shape"), [2, 1], "state.inbox.senders.shape: expected 3 rows"),
+        (("inbox", "senders", "data"), b"\x00" * 8, "state.inbox.senders.data: 8 bytes"),
+        (("inbox", "senders", "data"), struct.pack("<3q", -1, 1, 1), r"state.inbox.senders\[0, 0\]: not an agent id"),
+        (("inbox", "senders", "data"), struct.pack("<3q", 1, 2, 1), "state.inbox: held counts"),
+        (("inbox", "val", "data"), struct.pack("<2d", 0.001, math.nan), r"state.inbox.val\[1\]: expected finite consumed mass"),
+        (("inbox", "val", "data"), struct.pack("<2d", 0.001, -1.0), r"state.inbox.val\[1\]: expected finite consumed mass"),
+        (("inbox", "idx", "data"), struct.pack("<2i", 3, 3), r"state.inbox.idx\[1\]: 3 is not a sample index .* increasing"),
+        (("inbox", "idx", "data"), struct.pack("<2i", 3, N_SAMPLES), rf"state.inbox.idx\[1\]: {N_SAMPLES} is not a sample index"),
+        (("inbox", "stamp", "data"), struct.pack("<2q", 1, 9), r"state.inbox.stamp\[1\]: 9 is not in \(since, version\]"),
+        (("inbox", "parts", "data"), struct.pack("<5q", 4, 1, 0, 2, 2), r"state.inbox.parts\[3, 0\]: complete 2 exceeds version 1"),
+        (("inbox", "parts", "data"), struct.pack("<5q", 4, 1, 0, 1, 1), "state.inbox: entry counts .parts.4.. add up to 1, but there are 2"),
     ],
 )
 def test_bad_state_fields_are_refused_with_a_clear_message(path: tuple, value: object, match: str) -> None:
@@ -472,24 +500,72 @@ def test_state_accepts_lists_for_vectors() -> None:
     assert out.x.dtype == np.float64 and out.x.tolist() == [1.0, 0.0, 0.0]
 
 
+def _inbox_array(obj: dict, key: str) -> np.ndarray:
+    a = obj["inbox"][key]
+    return np.frombuffer(a["data"], dtype=a["dtype"]).reshape(a["shape"]).copy()
+
+
+def _with_array(obj: dict, key: str, arr: np.ndarray) -> dict:
+    return replaced(obj, ("inbox", key), {"dtype": obj["inbox"][key]["dtype"], "shape": list(arr.shape),
+                                          "data": arr.astype(obj["inbox"][key]["dtype"]).tobytes()})
+
+
 def test_state_senders_must_increase_on_the_wire() -> None:
     obj = state_obj()
-    entry = obj["inbox"][0]
-    obj["inbox"] = [entry, dict(entry)]
+    senders = _inbox_array(obj, "senders")
+    two = np.concatenate([senders, senders], axis=1)
+    obj = _with_array(obj, "senders", two)
+    for key in ("held", "parts"):
+        obj = _with_array(obj, key, np.concatenate([_inbox_array(obj, key)] * 2, axis=1))
+    for key in ("idx", "val", "stamp"):
+        obj = _with_array(obj, key, np.concatenate([_inbox_array(obj, key)] * 2))
     with pytest.raises(ProtocolError, match="senders must be strictly increasing"):
         decode_state_obj(obj)
+    two[0, 1] += 1
+    assert len(decode_state_obj(_with_array(obj, "senders", two)).inbox) == 2  # the same delta from two senders is fine
 
 
 def test_state_inbox_size_is_bounded() -> None:
     obj = state_obj()
-    obj["inbox"] = [None] * (P.MAX_INBOX + 1)
-    with pytest.raises(ProtocolError, match=f"at most {P.MAX_INBOX}"):
-        decode_state_obj(obj)
+    many = np.zeros((3, P.MAX_INBOX + 1), dtype=np.int64)
+    many[0] = np.arange(P.MAX_INBOX + 1)
+    with pytest.raises(ProtocolError, match=rf"state.inbox.senders.shape: expected a length in \[0, {P.MAX_INBOX}\]"):
+        decode_state_obj(_with_array(obj, "senders", many))
+
+
+def test_a_delta_travels_as_its_senders() -> None:
+    d = base_state().inbox[0].delta
+    with pytest.raises(ProtocolError, match="inbox.delta.origin: a delta made by agent 3, sent as agent 4's"):
+        P.InboxEntry(4, d)
+    with pytest.raises(ProtocolError, match="delta.origin: a delta made by agent 3, sent as agent 2's"):
+        P.ControlMsg(SWARM, 2, 5, [0.0, 0.0, 0.3], d, False, 4242)
+    obj = msgpack.unpackb(P.encode_control(base_control()), raw=False)
+    obj["delta"]["origin"] = 7
+    with pytest.raises(ProtocolError, match="delta.origin: a delta made by agent 7, sent as agent 2.s"):
+        P.decode_control(msgpack.packb(obj, use_bin_type=True), SWARM, 2, 3, n_samples=N_SAMPLES)
+
+
+def test_an_empty_inbox_is_for_any_number_of_samples() -> None:
+    empty = P.encode_state(P.StateMsg(swarm=SWARM, id=2, tick=1, t=0.1, x=np.array([1.0, 0, 0]), v=np.zeros(3)))
+    for n_samples in (0, N_SAMPLES, None):
+        assert P.decode_state(empty, SWARM, 2, 3, n_samples).inbox == ()
 
 
 def test_state_without_n_samples_checks_each_delta_against_its_own_n() -> None:
     out = decode_state_obj(state_obj(), n_samples=None, agent_id=None, n=None)
     assert out.inbox[0].delta.n_samples == N_SAMPLES
+
+
+@pytest.mark.parametrize(("value", "match"), [(-0.5, "control.known: expected a number >= 0"),
+                                              (math.nan, "control.known: expected a finite number"),
+                                              ("1", "control.known: expected a number, got str")])
+def test_control_known_mass_must_be_a_finite_non_negative_number(value, match) -> None:
+    obj = msgpack.unpackb(P.encode_control(base_control()), raw=False)
+    obj["known"] = value
+    with pytest.raises(ProtocolError, match=match):
+        P.decode_control(msgpack.packb(obj, use_bin_type=True), SWARM, 2, 3, n_samples=N_SAMPLES)
+    obj.pop("known")
+    assert P.decode_control(msgpack.packb(obj, use_bin_type=True), SWARM, 2, 3, n_samples=N_SAMPLES).known is None
 
 
 def test_control_tick_must_match_when_expected() -> None:

@@ -48,3 +48,31 @@ def test_launch_refuses_a_run_folder_in_use(tmp_path, capsys):
     (tmp_path / "x").write_text("taken")
     assert main(["launch", "--scenario", "sphere", "--out", str(tmp_path)]) == 2
     assert "not empty" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("pieces", "given", "want"),
+    [
+        ({"router", "world", "agents"}, None, ["--nice", "5"]),
+        ({"world", "agents"}, None, ["--nice", "5"]),
+        ({"agents"}, None, []),  # an agents-only host: no world to make room for
+        ({"router", "world", "agents"}, 0, []),
+        ({"agents"}, 7, ["--nice", "7"]),
+    ],
+)
+def test_launch_lowers_its_agents_priority_only_beside_a_world(pieces, given, want):
+    from argparse import Namespace
+
+    from rd2oc_swarm.swarm_cli import _agent_args
+
+    assert _agent_args(Namespace(world_timeout=None, agent_nice=given), frozenset(pieces)) == want
+
+
+@pytest.mark.parametrize("value", ["-1", "20", "five"])
+def test_launch_refuses_a_bad_agent_niceness(value, capsys):
+    from rd2oc_swarm.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["launch", "--agent-nice", value])
+    assert exc.value.code == 2
+    assert "--agent-nice: expected an integer in [0, 19]" in capsys.readouterr().err

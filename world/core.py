@@ -17,14 +17,18 @@ controls and presence; this module is what the unit tests drive directly.
 Coverage
 --------
 The coverage of ``sim.run`` comes from ``sim.team_belief`` of the agents'
-controllers (their ledgers). The world sees no ledger, but it sees every
-delta an agent hears (it routes them) and every delta it sends, which hold
-every entry of its ledger (its own consumption is in the outgoing delta of
-the same tick). So the world keeps, per agent, a *mirror*
-:class:`~rd2oc_swarm.coverage.ledger.Ledger` that merges the same deltas;
-the merge is a join semilattice, so the mirror is the agent's ledger, and
-``team_belief`` of the mirrors is the simulator's. An agent that left keeps
-its mirror: what it consumed stays consumed.
+controllers: each agent's own row of its ledger, what it consumed itself.
+The world sees no ledger, but every version of an agent's own row is in the
+delta it sends in the tick it consumed (no neighbour can hold that version
+yet, so :meth:`~rd2oc_swarm.coverage.ledger.Ledger.delta_for` includes it).
+So the world keeps, per agent, a *mirror*
+:class:`~rd2oc_swarm.coverage.ledger.Ledger` that merges the deltas the agent
+sends: its own row is the agent's, and ``team_belief`` of the mirrors is the
+simulator's. (Merging the agent's inbox too would make the whole mirror the
+agent's ledger, at the cost of every delta of a crowd merged once per
+receiver each tick; the agent reports what it knows, ``known``, in its
+controls instead.) An agent that left keeps its mirror: what it consumed
+stays consumed.
 
 Agents that join later
 ----------------------
@@ -110,43 +114,6 @@ class Body:
         return self.set_up and self.alive and not self.killed
 
 
-class RelayDelta(LedgerDelta):
-    """A delta the world relays: encoded once for all its receivers.
-
-    The world sends one agent's delta to every agent in range, so it keeps
-    the wire form of the first encoding (:meth:`to_wire`).
-    """
-
-    @classmethod
-    def of(cls, delta: LedgerDelta) -> RelayDelta:
-        """``delta`` as a :class:`RelayDelta` (itself if it is one)."""
-        return delta if isinstance(delta, cls) else cls(delta.n_samples, delta.agents, delta.origin, delta.held)
-
-    def to_wire(self) -> dict:
-        wire = self.__dict__.get("_wire")
-        if wire is None:
-            wire = super().to_wire()
-            object.__setattr__(self, "_wire", wire)
-        return wire
-
-
-def _merge_new(ledger: Ledger, delta: LedgerDelta) -> None:
-    """Merge only the parts of ``delta`` that ``ledger`` does not hold yet.
-
-    A ledger at version ``v`` of agent ``q`` holds everything ``q`` did up
-    to ``v``, so an agent entry with ``version <= v`` (and every entry of
-    it, stamped at most ``version``) would change nothing; one with no
-    sample and no version range carries nothing either. Skipping them gives
-    the same ledger as merging the whole delta, for a fraction of the work
-    (the deltas of a crowd repeat each other's news).
-    """
-    held = ledger.versions()
-    fresh = {q: a for q, a in delta.agents.items()
-             if a.version > held.get(q, 0) and (a.n_entries or a.complete > a.since)}
-    if fresh:
-        ledger.merge(LedgerDelta(delta.n_samples, fresh), check=False)
-
-
 @dataclass
 class Control:
     """What the world applies for one agent at one tick.
@@ -157,10 +124,14 @@ class Control:
         Covariant acceleration, tangent at the agent's ``x_k``.
     delta : LedgerDelta or None
         Its outgoing delta (None: nothing to relay).
+    relay : bool
+        Deliver ``delta`` to the agents in range (False: only the world's
+        mirror of the agent's ledger merges it; see :meth:`WorldCore.step`).
     """
 
     u: np.ndarray
     delta: LedgerDelta | None
+    relay: bool = True
 
 
 @dataclass
@@ -340,22 +311,18 @@ class WorldCore:
         x = np.array([b.x for b in bodies]).reshape(len(ids), self.n)
         v = np.array([b.v for b in bodies]).reshape(len(ids), self.n)
         u = np.zeros_like(x)
-        controls = {i: Control(c.u, None if c.delta is None else RelayDelta.of(c.delta)) for i, c in controls.items()}
         if missed is None:
             missed = [i for i in ids if i not in controls and i not in left]
         for i in missed:
             self.bodies[i].misses += 1
         entries = []
         for a, b in enumerate(bodies):
-            for e in inboxes.get(b.id, []):
-                _merge_new(b.mirror, e.delta)
             c = controls.get(b.id)
-            if c is None:
-                continue
-            u[a] = c.u
-            if c.delta is not None:
-                _merge_new(b.mirror, c.delta)
-                entries.append(c.delta.n_entries)
+            if c is not None:
+                u[a] = c.u
+                if c.delta is not None:
+                    b.mirror.merge(c.delta, check=False)
+                    entries.append(c.delta.n_entries)
         coverage, changed = self._refresh_belief()
         moving = [a for a, b in enumerate(bodies) if b.id not in left]
         heard_pairs = np.zeros((0, 2), dtype=np.int64)
@@ -367,7 +334,7 @@ class WorldCore:
                 inbox = [
                     InboxEntry(mv_ids[s], controls[mv_ids[s]].delta)
                     for s in np.flatnonzero(heard[r])
-                    if mv_ids[s] in controls and controls[mv_ids[s]].delta is not None
+                    if mv_ids[s] in controls and controls[mv_ids[s]].delta is not None and controls[mv_ids[s]].relay
                 ]
                 self.bodies[i].inbox = inbox
             ii, jj = np.nonzero(np.triu(heard, k=1))

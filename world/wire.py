@@ -1,10 +1,11 @@
 """State messages for many receivers: the world's fast path to :func:`rd2oc_swarm.protocol.encode_state`.
 
 One agent's delta goes to every agent in range, so a tick's state messages
-repeat the same inbox entries many times. :func:`encode_state` packs each
-entry ``{"from", "delta"}`` once (cached on its :class:`~world.core.RelayDelta`)
-and splices the packed entries into the protocol's own encoding of the state
-without its inbox. The bytes are exactly those of
+repeat the same deltas many times. :func:`encode_state` flattens each delta
+once (:func:`rd2oc_swarm.coverage.inbox.flat_parts` keeps the arrays on the
+delta), builds each receiver's inbox from those arrays, and splices it into
+the protocol's own encoding of the state without its inbox, which skips
+re-validating what the world built itself. The bytes are exactly those of
 ``protocol.encode_state`` (a unit test checks it); the protocol module stays
 the one definition of the layout.
 """
@@ -17,24 +18,10 @@ import msgpack
 import numpy as np
 
 from rd2oc_swarm import protocol
+from rd2oc_swarm.coverage.inbox import inbox_to_wire
 from rd2oc_swarm.protocol import InboxEntry
 
-from .core import RelayDelta
-
-_EMPTY_INBOX = msgpack.packb("inbox") + msgpack.packb([])
-_PACKER = msgpack.Packer(use_bin_type=True)
-
-
-def _entry_bytes(entry: InboxEntry) -> bytes:
-    delta = entry.delta
-    if isinstance(delta, RelayDelta):
-        cached = delta.__dict__.get("_entry")
-        if cached is not None and cached[0] == entry.sender:
-            return cached[1]
-    packed = msgpack.packb({"from": entry.sender, "delta": delta.to_wire()}, use_bin_type=True)
-    if isinstance(delta, RelayDelta):
-        object.__setattr__(delta, "_entry", (entry.sender, packed))
-    return packed
+_EMPTY_INBOX = msgpack.packb("inbox") + msgpack.packb(protocol.encode_inbox(()), use_bin_type=True)
 
 
 def encode_state(swarm: str, agent_id: int, tick: int, t: float, x: np.ndarray, v: np.ndarray,
@@ -55,5 +42,6 @@ def encode_state(swarm: str, agent_id: int, tick: int, t: float, x: np.ndarray, 
     if at < 0:  # the protocol's layout changed: take the slow, certain path
         return protocol.encode_state(protocol.StateMsg(swarm=swarm, id=agent_id, tick=tick, t=t, x=x, v=v,
                                                        inbox=tuple(inbox), final=final))
-    cut = at + len(_EMPTY_INBOX)
-    return b"".join([base[: cut - 1], _PACKER.pack_array_header(len(inbox)), *map(_entry_bytes, inbox), base[cut:]])
+    wire = inbox_to_wire([e.sender for e in inbox], [e.delta for e in inbox], inbox[0].delta.n_samples)
+    packed = msgpack.packb("inbox") + msgpack.packb(wire, use_bin_type=True)
+    return b"".join([base[:at], packed, base[at + len(_EMPTY_INBOX):]])

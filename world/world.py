@@ -26,12 +26,22 @@ and a miss. With a seed and no faults, the run reproduces ``simulate``.
 ``--realtime``: ticks follow the wall clock every ``dt``; the controls that
 arrived during a tick are applied at its end, one that arrives after its
 tick ended is a miss for that tick and is applied at the next (projected
-onto the tangent plane at the agent's new position), and a tick the world
+onto the tangent plane at the agent's new position; its delta goes into the
+agent's mirror but is not relayed, docs/swarm.md), and a tick the world
 itself could not finish in time (an overrun) shifts the next one.
 
 Every message received is validated (:mod:`rd2oc_swarm.protocol`); one that
 fails is dropped and counted (``rejected_messages`` in the status). Callbacks
 only queue what arrives; all the world's state lives in the main thread.
+
+Signed messages
+---------------
+With ``--key-file MASTER`` (the swarm's master key, :mod:`rd2oc_swarm.auth`)
+every message between the world and agent ``i`` is signed with agent
+``i``'s key (docs/protocol.md, "Signed messages"): the world accepts only
+setup queries and controls whose MAC verifies with that key, signs every
+state and setup reply it sends to ``i``, and counts whatever fails. Agents
+it spawns get their own key file (``<run folder>/keys/agent-<i>.key``).
 """
 
 from __future__ import annotations
@@ -52,10 +62,12 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from rd2oc_swarm import bus, keys, protocol
+from rd2oc_swarm import auth, bus, keys, protocol
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
 from rd2oc_swarm.launcher import (
+    AGENT_NICE,
     NO_SHM,
+    quiet_gc,
     add_scenario_arguments,
     agent_command,
     pid_runs,
@@ -124,6 +136,8 @@ class World:
         Draw ``trajectories.png`` at the end.
     spawn_agents : bool
         Start agent processes for ``add`` requests.
+    keyring : auth.Keyring or None
+        The swarm's keys: sign and require signed messages (None: unsigned, the default).
     """
 
     def __init__(
@@ -141,6 +155,7 @@ class World:
         idle_timeout: float = 60.0,
         figure: bool = True,
         spawn_agents: bool = True,
+        keyring: auth.Keyring | None = None,
     ) -> None:
         if mode not in protocol.MODES:
             raise ConfigError(f"mode: expected one of {list(protocol.MODES)}, got {mode!r}")
@@ -158,6 +173,14 @@ class World:
         self.idle_timeout = idle_timeout
         self.figure = figure
         self.spawn_agents = spawn_agents
+        if keyring is not None and keyring.swarm != self.swarm:
+            raise ConfigError(f"keyring: made for swarm {keyring.swarm!r}, not {self.swarm!r}")
+        self.keyring = keyring
+        #: per agent, the mass it reported knowing consumed (its latest control's ``known``)
+        self.known: dict[int, float] = {}
+        #: per agent, the states it reported rejecting (its latest control's ``rejected``)
+        self.state_rejections: dict[int, int] = {}
+        self._key_files: list[Path] = []
         self.steps = scenario.steps
         self.n = self.core.n
         self.n_samples = int(self.core.samples.shape[0])
@@ -255,6 +278,7 @@ class World:
                         reason = "no agents"
                         return 1
                     self.phase = "running"
+                    quiet_gc()
                     self.t_start = time.monotonic()
                     reason, complete = self._loop()
                     code = 1 if self.abort else 0
@@ -326,6 +350,8 @@ class World:
         body = self.core.bodies.get(agent_id)
         if body is None or not body.set_up:
             raise ProtocolError(f"control from agent {agent_id}, which has not asked for its setup")
+        if self.keyring is not None:
+            _, payload = protocol.decode_signed(payload, "control", self.swarm, self.keyring.agent, agent_id)
         msg = protocol.decode_control(payload, self.swarm, agent_id, self.n, n_samples=self.n_samples)
         tick = self.core.tick
         if msg.tick > tick:
@@ -334,6 +360,9 @@ class World:
             return
         body.pid = msg.pid
         body.done = msg.done
+        self.state_rejections[agent_id] = msg.rejected
+        if msg.known is not None:
+            self.known[agent_id] = msg.known
         if msg.tick == tick and agent_id in self.awaiting:
             u = np.array(msg.u)
             try:
@@ -348,7 +377,6 @@ class World:
         if self.mode == "realtime" and msg.tick < tick and agent_id not in self.controls:
             u = self.core.manifold.to_tangent(body.x, np.array(msg.u), check=False)
             body.late_u = u
-            # the delta still reaches the neighbours, one tick late
             self._late_deltas[agent_id] = msg.delta
 
     def _handle_alive(self, key: str, present: bool) -> None:
@@ -396,7 +424,13 @@ class World:
             query.reply_err(protocol.encode_error(self.swarm, message))
 
     def _q_setup(self, payload: bytes) -> bytes:
-        agent_id = protocol.decode_setup_request(payload, self.swarm)
+        if self.keyring is None:
+            agent_id = protocol.decode_setup_request(payload, self.swarm)
+        else:
+            signer, payload = protocol.decode_signed(payload, "setup-request", self.swarm, self.keyring.agent)
+            agent_id = protocol.decode_setup_request(payload, self.swarm)
+            if agent_id != signer:
+                raise ProtocolError(f"setup request: for agent {agent_id}, signed for agent {signer}")
         body = self.core.bodies.get(agent_id)
         if body is not None and body.killed:
             raise ConfigError(f"agent {agent_id} was killed in this run; use another id")
@@ -410,12 +444,19 @@ class World:
             swarm=self.swarm, id=agent_id, scenario=self.scenario.source, samples=self.core.samples,
             beta0=self.core.beta0, alpha=body.alpha, capacity=body.capacity, tick=self.core.tick,
         )  # fmt: skip
-        return protocol.encode_setup(msg)
+        return self._sign(protocol.encode_setup(msg), "setup", agent_id)
+
+    def _sign(self, payload: bytes, kind: str, agent_id: int) -> bytes:
+        """``payload`` in a signed envelope for agent ``agent_id`` when the world has keys; as is otherwise."""
+        if self.keyring is None:
+            return payload
+        return protocol.encode_signed(payload, kind, self.swarm, agent_id, self.keyring.agent(agent_id))
 
     def _q_status(self, payload: bytes) -> bytes:
         protocol.decode_status_request(payload, self.swarm)
         agents = [
-            protocol.AgentStatus(id=b.id, pid=b.pid, alive=b.alive and not b.killed, misses=b.misses, x=b.x)
+            protocol.AgentStatus(id=b.id, pid=b.pid, alive=b.alive and not b.killed, misses=b.misses, x=b.x,
+                                 rejected=self.state_rejections.get(b.id, 0))
             for b in self.core.bodies.values()
             if b.set_up or b.joined_at is not None or b.id in self.children
         ]
@@ -427,11 +468,11 @@ class World:
         obj = reply.as_dict()
         obj.update({
             "phase": self.phase, "late_controls": self.late, "overruns": self.overruns, "dt": self.core.dt,
+            "signed": self.keyring is not None,
             "coverage": float(1.0 - self.core.team_belief.sum() / self.core.beta0.sum()),
-            # per agent, as the world's mirror of its ledger knows: mass it consumed, mass it knows consumed
+            # per agent: mass it consumed (the world's mirror of its own row), mass it knows consumed (its report)
             "ledgers": [
-                {"id": b.id, "own": float(b.mirror.consumed(b.id).sum()),
-                 "known": float((self.core.beta0 - b.mirror.belief()).sum())}
+                {"id": b.id, "own": float(b.mirror.consumed(b.id).sum()), "known": self.known.get(b.id)}
                 for b in self.core.bodies.values() if b.set_up
             ],
         })  # fmt: skip
@@ -473,7 +514,13 @@ class World:
 
     # ---------------------------------------------------------------- agents
     def _spawn_agent(self, agent_id: int) -> None:
-        cmd = agent_command(self.swarm, agent_id, self.agent_connect, self.zenoh_config, self.zenoh_set)
+        extra: list[str] = []
+        if self.keyring is not None:
+            key_file = self.keyring.write_agent_file(self.run_dir / "keys" / f"agent-{agent_id}.key", agent_id)
+            self._key_files.append(key_file)
+            extra = ["--key-file", str(key_file)]
+        cmd = agent_command(self.swarm, agent_id, self.agent_connect, self.zenoh_config, self.zenoh_set,
+                            [*extra, "--nice", str(AGENT_NICE)])
         proc = spawn(cmd, self.run_dir / "logs" / f"agent-{agent_id}.log")
         self.children[agent_id] = proc
         self.core.bodies[agent_id].pid = proc.pid
@@ -522,18 +569,30 @@ class World:
         live = [p for p in self.children.values() if p.poll() is None]
         if live and not wait_all(live, CHILD_GRACE):
             stop_processes(live)
+        for path in self._key_files:  # the run folder keeps no key once its agents are gone
+            path.unlink(missing_ok=True)
+        if self._key_files:
+            with contextlib.suppress(OSError):  # not empty: the launcher's agents' keys, which it removes
+                (self.run_dir / "keys").rmdir()
 
     # ================================================================ ticks
-    def _publish_state(self, body: Body, tick: int, inbox: list, final: bool) -> None:
-        pub = self.publishers.get(body.id)
+    def _publisher(self, agent_id: int) -> Any:
+        pub = self.publishers.get(agent_id)
         if pub is None:
             pub = self.session.declare_publisher(
-                keys.state_key(self.swarm, body.id),
+                keys.state_key(self.swarm, agent_id),
                 congestion_control=self._zenoh.CongestionControl.BLOCK,
                 reliability=self._zenoh.Reliability.RELIABLE,
             )
-            self.publishers[body.id] = pub
-        pub.put(encode_state(self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v, inbox, final))
+            self.publishers[agent_id] = pub
+        return pub
+
+    def _state_payload(self, body: Body, tick: int, inbox: list, final: bool) -> bytes:
+        payload = encode_state(self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v, inbox, final)
+        return self._sign(payload, "state", body.id)
+
+    def _publish_state(self, body: Body, tick: int, inbox: list, final: bool) -> None:
+        self._publisher(body.id).put(self._state_payload(body, tick, inbox, final))
 
     def _wait_for_team(self) -> bool:
         """Wait for the scenario's agents before tick 0; False if none came."""
@@ -558,8 +617,10 @@ class World:
         self.left = set()
         self.leaving = {}
         self._late_deltas = {}
-        for i in ids:
-            self._publish_state(self.core.bodies[i], self.core.tick, inboxes[i], final)
+        # every payload first, then the puts: the agents' states go out close together
+        payloads = [self._state_payload(self.core.bodies[i], self.core.tick, inboxes[i], final) for i in ids]
+        for i, payload in zip(ids, payloads):
+            self._publisher(i).put(payload)
         return ids, inboxes
 
     def _record(self, result: TickResult) -> None:
@@ -612,7 +673,8 @@ class World:
                 for i in missed:
                     b = self.core.bodies[i]
                     if b.late_u is not None:
-                        controls[i] = Control(b.late_u, self._late_deltas.get(i))
+                        # the mirror takes the late delta; the neighbours do not (see the module docstring)
+                        controls[i] = Control(b.late_u, self._late_deltas.get(i), relay=False)
                 for i in ids:
                     self.core.bodies[i].late_u = None
             result = self.core.step(ids, inboxes, controls, self.left, final=final, missed=missed)
@@ -625,7 +687,8 @@ class World:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rd2oc-world", description="The world of a distributed R-D2OC swarm: clock, physics, radio, records.")
     p.add_argument("--swarm", default="default", help="swarm name, [A-Za-z0-9_-]{1,64} (default: default)")
-    p.add_argument("--out", required=True, metavar="DIR", help="run folder (must not exist, or hold nothing but logs/ and pids.json)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="run folder (must not exist, or hold nothing but logs/, keys/ and pids.json)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep", help="wait for every agent each tick (default)")
     mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="tick with the wall clock every dt")
@@ -641,6 +704,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"the world's link lease, ms (default {bus.AGENT_LEASE_MS})")
     p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
     p.add_argument("--no-spawn", action="store_true", help="add requests place agents but start no process")
+    p.add_argument("--key-file", metavar="FILE", default=None,
+                   help="the swarm's master key (rd2oc-swarm keys new FILE): sign every message and accept only "
+                        "signed ones (default: unsigned)")
     bus.add_zenoh_arguments(p)
     return p
 
@@ -650,7 +716,7 @@ def _prepare_run_dir(out: str) -> Path:
     if path.exists():
         if not path.is_dir():
             raise ConfigError(f"--out: {path} exists and is not a folder")
-        if any(c.name not in ("logs", "pids.json") for c in path.iterdir()):
+        if any(c.name not in ("logs", "pids.json", "keys") for c in path.iterdir()):
             raise ConfigError(f"--out: {path} is not empty; choose a new folder")
     path.mkdir(parents=True, exist_ok=True)
     (path / "logs").mkdir(exist_ok=True)
@@ -668,11 +734,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_dir = _prepare_run_dir(args.out)
         conf = bus.config_from_args(args, "client", lease_ms=args.lease_ms)
         connect = args.connect or (bus.endpoints(conf, "connect/endpoints") if args.zenoh_config else [bus.DEFAULT_ENDPOINT])
+        keyring = None if args.key_file is None else auth.Keyring(auth.read_master(args.key_file), args.swarm)
         world = World(
             scenario, args.swarm, run_dir, conf, mode=args.mode, agent_connect=connect,
             zenoh_config=args.zenoh_config, zenoh_set=user_set, tick_timeout=args.tick_timeout,
             start_timeout=args.start_timeout, idle_timeout=args.idle_timeout, figure=not args.no_plot,
-            spawn_agents=not args.no_spawn,
+            spawn_agents=not args.no_spawn, keyring=keyring,
         )  # fmt: skip
     except (Rd2ocError, ValueError) as exc:
         print(f"rd2oc-world: error: {exc}", file=sys.stderr)

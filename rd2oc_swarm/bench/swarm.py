@@ -55,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from ..argtypes import niceness
 from ..launcher import child_env, free_tcp_endpoint, pid_runs, stop_foreign, stop_processes
 
 #: The goals of issue 4.
@@ -423,8 +424,11 @@ def _poll(pred: Callable[[], Any], deadline: float, interval: float = 0.05) -> A
 
 
 def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Path, timeout: float,
-               tick_timeout: float, ready_timeout: float, interval: float, probe: bool) -> dict[str, Any]:
+               tick_timeout: float, ready_timeout: float, interval: float, probe: bool,
+               extra: Sequence[str] = ()) -> dict[str, Any]:
     """One ``rd2oc-swarm launch`` with ``/proc`` sampling and (optionally) the tick probe.
+
+    ``extra``: more ``launch`` options (e.g. ``--agent-nice 0``).
 
     Returns
     -------
@@ -447,7 +451,8 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
     endpoint = free_tcp_endpoint()
     swarm = f"bench{os.getpid()}x{next(_counter)}"
     cmd = _cli("launch", *scenario_args, "--swarm", swarm, "--listen", endpoint, "--out", str(run_dir),
-               f"--{mode}", "--no-plot", "--tick-timeout", f"{tick_timeout:g}", "--ready-timeout", f"{ready_timeout:g}")
+               f"--{mode}", "--no-plot", "--tick-timeout", f"{tick_timeout:g}", "--ready-timeout", f"{ready_timeout:g}",
+               *extra)
     sampler = ProcSampler(interval)
     tick_probe: TickProbe | None = None
     pids: dict[str, Any] | None = None
@@ -648,7 +653,8 @@ def lockstep_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
                 got[what] = run_simulate(sc, base / f"simulate-{r}", args.timeout)
             else:
                 got[what] = run_launch("lockstep", sc, args.lockstep_agents, base / f"lockstep-{r}", args.timeout,
-                                       args.tick_timeout, args.ready_timeout, args.interval, not args.no_probe)
+                                       args.tick_timeout, args.ready_timeout, args.interval, not args.no_probe,
+                                       _launch_extra(args))
         a, b = got["launch"]["positions"], got["simulate"]["positions"]
         diffs.append(float(np.abs(a - b).max()) if a.shape == b.shape else None)
         sims.append(got["simulate"])
@@ -684,7 +690,7 @@ def realtime_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
     """One ``launch --realtime`` run."""
     sc = _scenario_args(args.scenario, args.realtime_agents, args.realtime_steps, args.seed, args.samples)
     run = run_launch("realtime", sc, args.realtime_agents, base / "realtime", args.timeout, args.tick_timeout,
-                     args.ready_timeout, args.interval, not args.no_probe)
+                     args.ready_timeout, args.interval, not args.no_probe, _launch_extra(args))
     summary = _launch_summary(run)
     dt = float(run["metrics"]["dt"])
     missed = summary["misses"]["missed_pct"]
@@ -768,7 +774,7 @@ def format_table(result: dict[str, Any]) -> str:
     """The figures as text, one section per benchmark."""
     h = result["host"]
     lines = [f"host: {h['cpus']} CPUs, load average before {h['loadavg_before']}, after {h.get('loadavg_after')}; "
-             f"this benchmark's own CPU {_f(h.get('bench_cpu_s'), '.1f')} s"]
+             f"this benchmark's own CPU {_f(h.get('bench_cpu_s'), '.1f')} s; agents' nice +{h.get('agent_nice')}"]
     lo = result.get("lockstep")
     if lo:
         lines += [
@@ -797,6 +803,10 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _launch_extra(args: argparse.Namespace) -> list[str]:
+    return [] if args.agent_nice is None else ["--agent-nice", str(args.agent_nice)]
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rd2oc-swarm bench swarm", description=__doc__.splitlines()[0])
     add = p.add_argument
@@ -813,6 +823,7 @@ def _parser() -> argparse.ArgumentParser:
     add("--tick-timeout", type=float, default=10.0, metavar="S",
         help="launch --tick-timeout (default 10: on a loaded machine a slow tick must not become a miss)")
     add("--ready-timeout", type=float, default=300.0, metavar="S", help="launch --ready-timeout (default 300)")
+    add("--agent-nice", type=niceness, default=None, metavar="N", help="launch --agent-nice (default: launch's)")
     add("--timeout", type=float, default=900.0, metavar="S", help="seconds each command may run (default 900)")
     add("--interval", type=float, default=0.5, metavar="S", help="seconds between /proc samples (default 0.5)")
     add("--no-probe", action="store_true", help="no zenoh probe (no latency figures)")
@@ -843,7 +854,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rd2oc-swarm bench swarm: error: {problem}", file=sys.stderr)
         return 2
     load = [round(v, 2) for v in os.getloadavg()]
-    result: dict[str, Any] = {"host": {"cpus": os.cpu_count(), "loadavg_before": load}}
+    from ..launcher import AGENT_NICE
+
+    nice = AGENT_NICE if args.agent_nice is None else args.agent_nice
+    result: dict[str, Any] = {"host": {"cpus": os.cpu_count(), "loadavg_before": load, "agent_nice": nice}}
     with contextlib.ExitStack() as stack:
         if args.keep:
             base = Path(args.keep)

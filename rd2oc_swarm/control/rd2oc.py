@@ -1177,6 +1177,9 @@ class AgentController:
     def incoming(self, deltas: Sequence[LedgerDelta], check: bool = True) -> int:
         """Merge the neighbours' deltas (as merging them in the given order); remember their versions.
 
+        Each sender's versions are remembered from its last delta in ``deltas``
+        (several ticks' inboxes can be merged in one call, oldest first).
+
         A sender's versions are its delta's :attr:`LedgerDelta.sender_versions`:
         its ``held``, or for a delta without ``held`` (one built by hand) the
         ``complete`` of its agent entries, which the sender holds too.
@@ -1205,7 +1208,15 @@ class AgentController:
             if d.n_samples != n:
                 raise ProtocolError(f"deltas: a delta for {d.n_samples} samples, this ledger has {n}")
         grown = self._ledger.merge_many(deltas, check=check) if deltas else 0
-        self._heard = list(deltas)
+        newest: dict[int, LedgerDelta] = {}
+        unnamed = []
+        for d in deltas:
+            if d.origin is None:
+                unnamed.append(d)
+            else:
+                newest.pop(d.origin, None)
+                newest[d.origin] = d
+        self._heard = unnamed + list(newest.values())
         return grown
 
 

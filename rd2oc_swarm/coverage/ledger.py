@@ -35,7 +35,9 @@ has seen.
 Exchanging, and what it costs
 -----------------------------
 An agent builds its delta with :meth:`Ledger.delta_for_heard` from the deltas
-it heard last (their :attr:`LedgerDelta.held`: what each sender held), and
+it heard last (their :attr:`LedgerDelta.held`: what each sender held; other
+agents' rows only where a neighbour still lacked what this ledger held one
+exchange earlier, the relay rule of :meth:`Ledger.delta_for`), and
 merges what it hears with :meth:`Ledger.merge_many`: the same ledger as
 merging the deltas one by one in that order, with the agent entries that
 cannot carry news (an agent's version already held, or neither entries nor
@@ -89,6 +91,8 @@ MAX_RANGES = 64
 MAX_SAMPLES = 2**31 - 1
 #: A merge of at most this many entries runs in Python, not numpy (cheaper for few).
 SMALL_MERGE = 128
+#: A received agent entry of at most this many entries is validated in Python, not numpy.
+SMALL_CHECK = 64
 
 _WIRE_DTYPES = {
     "idx": ("<i4", "<i8"),
@@ -282,11 +286,13 @@ class LedgerDelta:
         held_versions = _array_from_wire(held_in["version"], "ledger delta: held.version", ("<i8",), MAX_WIRE_AGENTS)
         if held_ids.shape != held_versions.shape:
             raise ProtocolError(f"ledger delta: held: {held_ids.shape[0]} ids but {held_versions.shape[0]} versions")
-        if np.any((held_ids < 0) | (held_ids > MAX_ID)) or np.any(np.diff(held_ids) <= 0):
+        ids_list, versions_list = held_ids.tolist(), held_versions.tolist()
+        increasing = all(a < b for a, b in zip(ids_list, ids_list[1:]))
+        if not increasing or (ids_list and not (0 <= ids_list[0] and ids_list[-1] <= MAX_ID)):
             raise ProtocolError(f"ledger delta: held.id: expected strictly increasing agent ids in [0, {MAX_ID}]")
-        if np.any((held_versions < 0) | (held_versions > MAX_VERSION)):
+        if not all(0 <= v <= MAX_VERSION for v in versions_list):
             raise ProtocolError(f"ledger delta: held.version: expected versions in [0, {MAX_VERSION}]")
-        held = dict(zip(held_ids.tolist(), held_versions.tolist()))
+        held = dict(zip(ids_list, versions_list))
         agents_in = obj["agents"]
         if not isinstance(agents_in, (list, tuple)):
             raise ProtocolError(f"ledger delta: agents: expected a list, got {type(agents_in).__name__}")
@@ -338,22 +344,35 @@ def _wire_int(value: object, name: str, lo: int, hi: int) -> int:
     return value
 
 
-def _array_from_wire(obj: object, name: str, dtypes: tuple[str, ...], max_len: int) -> np.ndarray:
+def wire_array(obj: object, name: str, dtypes: tuple[str, ...], rows: int | None, max_len: int) -> np.ndarray:
+    """An untrusted ``{"dtype", "shape", "data"}`` map as an array of shape [rows, k] (or [k] when
+    ``rows`` is None), read-only; ProtocolError naming ``name`` for anything else."""
     if not isinstance(obj, dict) or set(obj) != _ARRAY_KEYS:
-        keys = sorted(map(repr, obj)) if isinstance(obj, dict) else type(obj).__name__
-        raise ProtocolError(f"{name}: expected a map with keys {sorted(_ARRAY_KEYS)}, got {keys}")
+        got = sorted(map(repr, obj)) if isinstance(obj, dict) else type(obj).__name__
+        raise ProtocolError(f"{name}: expected a map with keys {sorted(_ARRAY_KEYS)}, got {got}")
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if not isinstance(dtype, str) or dtype not in dtypes:
         raise ProtocolError(f"{name}.dtype: expected one of {list(dtypes)}, got {dtype!r:.40}")
-    if not isinstance(shape, (list, tuple)) or len(shape) != 1:
-        raise ProtocolError(f"{name}.shape: expected a list of one length, got {shape!r:.40}")
-    k = _wire_int(shape[0], f"{name}.shape[0]", 0, max_len)
-    if not isinstance(data, (bytes, bytearray)):
+    want = 1 if rows is None else 2
+    if (not isinstance(shape, list) or len(shape) != want
+            or not all(isinstance(s, int) and not isinstance(s, bool) for s in shape)):
+        raise ProtocolError(f"{name}.shape: expected a list of {want} integers, got {shape!r:.60}")
+    if rows is not None and shape[0] != rows:
+        raise ProtocolError(f"{name}.shape: expected {rows} rows, got {shape[0]}")
+    k = shape[-1]
+    if not 0 <= k <= max_len:
+        raise ProtocolError(f"{name}.shape: expected a length in [0, {max_len}], got {k}")
+    if not isinstance(data, bytes):
         raise ProtocolError(f"{name}.data: expected bytes, got {type(data).__name__}")
-    itemsize = np.dtype(dtype).itemsize
-    if len(data) != k * itemsize:
-        raise ProtocolError(f"{name}.data: {len(data)} bytes for shape [{k}] of {dtype} (expected {k * itemsize})")
-    return np.frombuffer(bytes(data), dtype=dtype)
+    itemsize = 8 if dtype[-1] == "8" else 4
+    if len(data) != (rows or 1) * k * itemsize:
+        raise ProtocolError(f"{name}.data: {len(data)} bytes for shape {shape} of {dtype}")
+    arr = np.frombuffer(data, dtype=dtype)
+    return arr if rows is None else arr.reshape(rows, k)
+
+
+def _array_from_wire(obj: object, name: str, dtypes: tuple[str, ...], max_len: int) -> np.ndarray:
+    return wire_array(obj, name, dtypes, None, max_len)
 
 
 def _validate_agent_delta(q: int, a: AgentDelta, n_samples: int, where: str) -> None:
@@ -377,6 +396,9 @@ def _validate_agent_delta(q: int, a: AgentDelta, n_samples: int, where: str) -> 
         raise ProtocolError(f"{where}: {k} entries for {n_samples} samples")
     if k == 0:
         return
+    if k <= SMALL_CHECK and _entries_ok(idx.tolist(), val.tolist(), st.tolist(), n_samples, a.since, a.version):
+        return
+    # Many entries, or a bad one: the vectorized checks, which also name the first bad entry.
     if idx[0] < 0 or idx[-1] >= n_samples or np.any(idx < 0) or np.any(idx >= n_samples):
         bad = int(np.flatnonzero((idx < 0) | (idx >= n_samples))[0])
         raise ProtocolError(f"{where}.indices[{bad}]: {int(idx[bad])} is not a sample index in [0, {n_samples})")
@@ -393,6 +415,22 @@ def _validate_agent_delta(q: int, a: AgentDelta, n_samples: int, where: str) -> 
     if np.any(bad_st):
         bad = int(np.flatnonzero(bad_st)[0])
         raise ProtocolError(f"{where}.stamps[{bad}]: {int(st[bad])} is not in (since, version] = ({a.since}, {a.version}]")
+
+
+def _entries_ok(idx: list, val: list, st: list, n_samples: int, since: int, version: int) -> bool:
+    """The checks of :func:`_validate_agent_delta` on a few entries, in Python: True if all pass."""
+    prev = -1
+    for j in idx:
+        if not prev < j < n_samples:
+            return False
+        prev = j
+    for x in val:
+        if not 0.0 <= x < _INF:  # also False for NaN
+            return False
+    return all(since < t <= version for t in st)
+
+
+_INF = float("inf")
 
 
 # ----------------------------------------------------------- version ranges
@@ -743,17 +781,30 @@ class Ledger:
     def delta_for(self, neighbour_versions: Sequence[Mapping[int, int]]) -> LedgerDelta:
         """The delta to broadcast to the agents in range.
 
-        With neighbours: the entries newer than, for each agent ``q``, the
+        With neighbours: for each agent ``q``, the entries newer than the
         minimum over the neighbours of the version of ``q`` they reported (0
-        where one has not heard of ``q``), so every listed neighbour that
-        merges it holds everything this ledger holds. Its size is at most the
-        number of entries that changed after that minimum version.
+        where one has not heard of ``q``), for this ledger's own row always
+        and for another agent's row only if this ledger already held a newer
+        version of it at its previous call (the *relay rule*). A listed
+        neighbour that merges it holds everything this ledger holds of
+        itself and of those rows; the rest follows with the next call.
 
-        With no neighbours: the entries newer than this ledger's own versions
-        at its previous ``delta_for`` call (everything on the first call), so
-        an isolated agent still advertises its new consumption. Its size is
-        at most the number of entries that changed since that call, plus any
-        held above a version gap.
+        The relay rule is what keeps a crowd's deltas small: the neighbours'
+        reports are one exchange old, so an agent that has just heard ``q``
+        would otherwise echo ``q``'s news to neighbours that heard it from
+        ``q`` at the same time, and every delta would carry a row for every
+        agent in range (n^2 rows per tick in a crowd of n). Waiting one
+        exchange lets the reports show who really lacks it; news still
+        crosses every hop, one tick later per relaying hop.
+        Its size is at most the number of entries that changed after those
+        minimum versions.
+
+        With no neighbours: the entries of this ledger's own row newer than
+        its own version at the previous ``delta_for`` call (everything on the
+        first call), so an agent that heard no one still advertises its new
+        consumption to whoever is in range. Other agents' rows follow the
+        relay rule once neighbours report what they hold. Its size is at
+        most the number of own entries that changed since that call.
 
         Every call remembers the versions held now, for the next
         no-neighbour call.
@@ -771,13 +822,22 @@ class Ledger:
         ids = self._ids
         zeros = [0] * len(ids)
         if len(neighbour_versions) == 0:
-            s = list(map(self._last_delta_for.get, ids, zeros))
+            mine = self._last_delta_for.get(self.owner, 0)
+            s = [mine if q == self.owner else _NO_ENTRIES for q in ids]
         else:
             columns = [list(map(nv.get, ids, zeros)) for nv in neighbour_versions]
-            s = columns[0] if len(columns) == 1 else list(map(min, *columns))
+            s = self._relayed(columns[0] if len(columns) == 1 else list(map(min, *columns)))
         out = self._delta(self._check_since(s))
         self._last_delta_for = dict(self._versions)
         return out
+
+    def _relayed(self, s: list[int]) -> list[int]:
+        """``s`` (the neighbours' least version, per row) with the rows of other agents left out
+        unless this ledger held a newer version at its previous :meth:`delta_for` call (the relay
+        rule, see :meth:`delta_for`)."""
+        before = self._last_delta_for
+        owner = self.owner
+        return [v if q == owner or before.get(q, 0) > v else _NO_ENTRIES for q, v in zip(self._ids, s)]
 
     def delta_for_heard(self, heard: Sequence[LedgerDelta]) -> LedgerDelta:
         """:meth:`delta_for` the senders of ``heard``: ``delta_for([d.sender_versions for d in heard])``.
@@ -811,7 +871,7 @@ class Ledger:
         np.minimum.at(lowest, pos, versions)
         heard_by = np.bincount(pos, minlength=n_rows)
         since = np.where(heard_by == len(heard), lowest, 0)
-        out = self._delta(self._check_since(since.tolist()))
+        out = self._delta(self._check_since(self._relayed(since.tolist())))
         self._last_delta_for = dict(self._versions)
         return out
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import time
 
 import msgpack
 import numpy as np
@@ -14,6 +16,7 @@ from hypothesis import strategies as st
 from agent.agent import AgentCore
 from rd2oc_swarm import protocol
 from rd2oc_swarm.errors import ConfigError
+from rd2oc_swarm.launcher import child_env, free_tcp_endpoint, stop_processes
 from world.core import WorldCore
 
 from ..world.helpers import SWARM, setup_for, small, state_payload
@@ -55,7 +58,7 @@ def _state(world, **changes):
     "mutate",
     [
         lambda o: o.update(swarm="other"),
-        lambda o: o.update(schema=2),
+        lambda o: o.update(schema=protocol.SCHEMA_VERSION + 1),
         lambda o: o.update(id=1),
         lambda o: o.update(x=[float("nan"), 0.0, 1.0]),
         lambda o: o.update(x=[0.0, 0.0, 2.0]),  # off the sphere
@@ -63,7 +66,8 @@ def _state(world, **changes):
         lambda o: o.update(x=[1e308, 1e308, 1e308]),
         lambda o: o.update(tick=-1),
         lambda o: o.update(tick=2**63),
-        lambda o: o.update(inbox=[{"from": 1, "delta": {"n": 5, "agents": []}}]),
+        lambda o: o.update(inbox={**o["inbox"], "held": "nope"}),
+        lambda o: o.update(inbox=[{"from": 1, "delta": {"n": 5, "agents": []}}]),  # schema 1's inbox
         lambda o: o.pop("x"),
     ],
 )
@@ -129,3 +133,32 @@ def test_the_agent_imports_neither_scipy_nor_matplotlib_nor_pot():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("value", ["-1", "20", "x"])
+def test_bad_niceness_is_a_usage_error(value):
+    r = subprocess.run([sys.executable, "-m", "agent", "--id", "0", "--nice", value], capture_output=True, text=True,
+                       timeout=60, env=child_env())
+    assert r.returncode == 2
+    assert "--nice: expected an integer in [0, 19]" in r.stderr
+
+
+@pytest.mark.timeout(60)
+def test_niceness_is_applied_to_the_agent_process(tmp_path):
+    """An agent started with --nice 3 runs 3 above its parent's nice value (no world: it gives up after its timeout)."""
+    endpoint = free_tcp_endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "agent", "--id", "0", "--nice", "3", "--setup-timeout", "20",
+                             "--connect", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, env=child_env(), start_new_session=True)
+    try:
+        want = os.getpriority(os.PRIO_PROCESS, 0) + 3
+        deadline = time.monotonic() + 30
+        seen = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            seen = os.getpriority(os.PRIO_PROCESS, proc.pid)
+            if seen == want:
+                break
+            time.sleep(0.05)
+        assert seen == want
+    finally:
+        stop_processes([proc])

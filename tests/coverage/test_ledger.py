@@ -228,10 +228,32 @@ def test_multi_hop_relay_reaches_an_agent_that_never_met_the_consumer():
     a, b, c = Ledger(0, beta0), Ledger(1, beta0), Ledger(2, beta0)
     a.record(np.array([1, 4]), np.array([0.1, 0.05]))
     b.merge(a.delta_for([b.versions()]))
+    # b learnt a's entries after its previous call: it waits one call before relaying them
+    first = b.delta_for([c.versions()])
+    assert 0 not in first.agents
+    c.merge(first)
     c.merge(b.delta_for([c.versions()]))
     np.testing.assert_array_equal(c.consumed(0), a.consumed(0))
     assert c.versions()[0] == 1
     np.testing.assert_array_equal(c.belief(), a.belief())
+
+
+def test_a_crowd_that_hears_everyone_relays_nothing_of_third_parties():
+    """All in range of all, every tick: each delta after the first carries only its sender's row."""
+    beta0 = np.full(12, 1 / 12)
+    ledgers = [Ledger(i, beta0) for i in range(4)]
+    heard: list[list[LedgerDelta]] = [[] for _ in ledgers]
+    for tick in range(6):
+        for i, ledger in enumerate(ledgers):
+            ledger.merge_many(heard[i])
+            ledger.record(np.array([(tick + 3 * i) % 12]), np.array([1e-3]))
+        outgoing = [ledger.delta_for([d.held for d in heard[i]]) for i, ledger in enumerate(ledgers)]
+        if tick > 0:
+            assert [sorted(d.agents) for d in outgoing] == [[i] for i in range(len(ledgers))]
+        heard = [[d for j, d in enumerate(outgoing) if j != i] for i in range(len(ledgers))]
+    for ledger in ledgers:
+        ledger.merge_many(heard[ledger.owner])
+    assert len({ledger.belief().tobytes() for ledger in ledgers}) == 1
 
 
 def test_agent_restarting_under_its_id_learns_its_past_and_stamps_above_it():
@@ -314,28 +336,38 @@ def test_merging_whole_ledgers_is_a_join(data):
 @SETTINGS
 @given(data=st.data())
 def test_delta_for_makes_every_neighbour_complete_and_carries_only_what_changed(data):
+    """Merging it makes every listed neighbour hold the sender's own row and every other row the
+    sender held newer at its previous call (the relay rule); a second call with the same reports
+    completes the rest. Every row it carries holds exactly the entries newer than the least
+    reported version."""
     ledgers, central, _ = setup(data)
     random_history(data, ledgers, central, steps=(1, 30))
     sender = data.draw(st.integers(0, len(ledgers) - 1))
     nbs = data.draw(st.lists(st.integers(0, len(ledgers) - 1).filter(lambda k: k != sender), min_size=1, max_size=4, unique=True))
     reported = [ledgers[k].versions() for k in nbs]
-    d = ledgers[sender].delta_for(reported)
-
-    bound = 0
-    for q in ledgers[sender].known_agents:
-        m = min(r.get(q, 0) for r in reported)
-        bound += len(central.changed_after(q, m))
-        if q in d.agents:
-            assert np.all(d.agents[q].stamps > m)
-    assert d.n_entries <= bound
-
+    if data.draw(st.booleans(), label="a previous call"):
+        ledgers[sender].delta_for([ledgers[k].versions() for k in data.draw(st.lists(st.sampled_from(nbs)), label="then")])
+    before = ledgers[sender]._last_delta_for
+    least = {q: min(r.get(q, 0) for r in reported) for q in ledgers[sender].known_agents}
+    first = ledgers[sender].delta_for(reported)
+    second = ledgers[sender].delta_for(reported)
     want_versions = ledgers[sender].versions()
-    for k in nbs:
-        ledgers[k].merge(wire_round_trip(d))
+    for d in (first, second):
+        bound = 0
         for q in ledgers[sender].known_agents:
-            assert np.all(ledgers[k].consumed(q) >= ledgers[sender].consumed(q))
-            assert ledgers[k].versions().get(q, 0) >= want_versions[q]
-        check_never_over_reports(ledgers[k], central)
+            bound += len(central.changed_after(q, least[q]))
+            if q in d.agents:
+                assert np.all(d.agents[q].stamps > least[q])
+                assert d.agents[q].indices.tolist() == np.flatnonzero(ledgers[sender].stamps(q) > least[q]).tolist()
+        assert d.n_entries <= bound
+    relayed = {q for q in ledgers[sender].known_agents if q == sender or before.get(q, 0) > least[q]}
+    for k in nbs:
+        for step, d in enumerate((first, second)):
+            ledgers[k].merge(wire_round_trip(d))
+            for q in ledgers[sender].known_agents if step else relayed:
+                assert np.all(ledgers[k].consumed(q) >= ledgers[sender].consumed(q))
+                assert ledgers[k].versions().get(q, 0) >= want_versions[q]
+            check_never_over_reports(ledgers[k], central)
 
 
 def test_delta_for_without_neighbours_advertises_what_changed_since_the_last_call():
@@ -348,6 +380,13 @@ def test_delta_for_without_neighbours_advertises_what_changed_since_the_last_cal
     assert a.delta_for([]).n_entries == 0
     a.record(np.array([3]), np.array([0.05]))
     assert a.delta_for([]).agents[7].indices.tolist() == [3]
+    other = Ledger(2, beta0)
+    other.record(np.array([1]), np.array([0.1]))
+    a.merge(other.delta())
+    a.record(np.array([4]), np.array([0.01]))
+    alone = a.delta_for([])
+    assert sorted(alone.agents) == [7]  # what it heard from others waits for a neighbour's report
+    assert alone.agents[7].indices.tolist() == [4]
 
 
 # ------------------------------------------------------------- belief cost path
@@ -532,8 +571,8 @@ def test_from_wire_rejects_random_mutations_with_protocol_error_only(data):
         (lambda a: a.update(version=-1), "version: expected an integer"),
         (lambda a: a.update(version=2.0), "version: expected an integer"),
         (lambda a: a.update(id=True), "id: expected an integer"),
-        (lambda a: a["idx"].update(shape=[2**40]), r"shape\[0\]"),
-        (lambda a: a["idx"].update(shape=[3, 1]), "shape: expected a list of one length"),
+        (lambda a: a["idx"].update(shape=[2**40]), r"idx.shape: expected a length in \[0, 10\]"),
+        (lambda a: a["idx"].update(shape=[3, 1]), "shape: expected a list of 1 integers"),
         (lambda a: a["val"].update(data=b"\x00" * 23), "23 bytes for shape"),
         (lambda a: a["val"].update(data="text"), "data: expected bytes"),
         (lambda a: a.pop("since"), "expected keys"),

@@ -46,7 +46,7 @@ def _garbage(swarm: str, agent_id: int) -> list[bytes]:
         bad = dict(obj)
         bad.update(change)
         if "u" in change:  # a control message's fields, broken
-            bad = {"schema": 1, "swarm": swarm, "id": agent_id, "tick": 0, "u": change["u"], "delta": change["delta"],
+            bad = {"schema": protocol.SCHEMA_VERSION, "swarm": swarm, "id": agent_id, "tick": 0, "u": change["u"], "delta": change["delta"],
                    "done": False, "pid": 1}
         out.append(msgpack.packb(bad, use_bin_type=True))
     return out

@@ -77,7 +77,7 @@ def test_add_and_kill_at_runtime_then_ctrl_c_ends_everything(launched):
 
     def learned(s):
         led = next((x for x in s.get("ledgers", []) if x["id"] == new), None)
-        return led is not None and led["known"] > led["own"] + 1e-12
+        return led is not None and led["known"] is not None and led["known"] > led["own"] + 1e-12
 
     sw.wait_status(learned, 30, "the new agent to learn the team's consumption")
     new_pid = sw.agent(sw.status(), new)["pid"]

@@ -31,9 +31,10 @@ def test_core_with_agent_cores_reproduces_simulate(name):
     np.testing.assert_allclose([r.coverage for r in results], ref.coverage, rtol=0, atol=1e-12)
     np.testing.assert_allclose(core.team_belief, ref.final_weights, rtol=0, atol=1e-12)
     assert all(not r.missed for r in results)
-    for i, a in agents.items():  # the world's mirror of each ledger is that ledger
-        np.testing.assert_array_equal(core.bodies[i].mirror.belief(), a.controller.belief)
-        assert core.bodies[i].mirror.versions() == {q: v for q, v in a.controller.ledger.versions().items() if v}
+    for i, a in agents.items():  # the world's mirror holds each agent's own row exactly
+        np.testing.assert_array_equal(core.bodies[i].mirror.consumed(i), a.controller.ledger.consumed(i))
+        np.testing.assert_array_equal(core.bodies[i].mirror.stamps(i), a.controller.ledger.stamps(i))
+        assert core.bodies[i].mirror.versions().get(i, 0) == a.controller.ledger.versions()[i]
 
 
 def test_a_missing_control_is_zero_acceleration_and_a_miss():
@@ -125,12 +126,11 @@ def test_place_refuses_a_point_of_the_wrong_dimension():
 def test_the_fast_state_encoding_is_the_protocols(name):
     from rd2oc_swarm import protocol
     from rd2oc_swarm.protocol import InboxEntry
-    from world.core import RelayDelta
     from world.wire import encode_state
 
     sc = small(name, agents=5, samples=60, steps=6, seed=3)
     core, _, agents = drive(sc)
-    deltas = {j: RelayDelta.of(a.controller.ledger.delta()) for j, a in agents.items()}
+    deltas = {j: a.controller.ledger.delta() for j, a in agents.items()}
     assert all(d.n_entries for d in deltas.values())
     for i, b in core.bodies.items():
         inbox = [InboxEntry(j, d) for j, d in sorted(deltas.items()) if j != i]

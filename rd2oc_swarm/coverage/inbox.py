@@ -1,0 +1,300 @@
+"""Many ledger deltas as one flat wire object: what one agent hears in one tick.
+
+A state message relays the deltas of every agent in range. Sent one map per
+delta (:meth:`LedgerDelta.to_wire`), a receiver in a crowd of ``n`` decodes
+and validates ``n`` small maps every tick, and the Python work per map, not
+the bytes, bounds the swarm. Here the deltas of one inbox travel as six
+arrays instead, validated in a few vectorized steps whatever their number::
+
+    {"n": n_samples,
+     "senders": <i8, shape [3, m]>,   # rows: sender id, held pairs, agent entries
+     "held":    <i8, shape [2, H]>,   # rows: agent id, version (each sender's held, in turn)
+     "parts":   <i8, shape [5, P]>,   # rows: agent id, version, since, complete, entries
+     "idx":     <i4 or i8, shape [E]>,
+     "val":     <f8, shape [E]>,
+     "stamp":   <i8, shape [E]>}
+
+Each array is ``{"dtype", "shape", "data"}`` (raw little-endian bytes).
+An empty inbox (``m = 0``) may give any ``n``. Sender ``k`` owns the next ``senders[1, k]`` columns of ``held`` and the next
+``senders[2, k]`` columns of ``parts``; part ``p`` owns the next
+``parts[4, p]`` entries of ``idx``, ``val`` and ``stamp``. Every part means
+what :class:`~rd2oc_swarm.coverage.ledger.AgentDelta` means, and each
+sender's slice is exactly the :class:`LedgerDelta` it sent (its ``origin`` is
+the sender). Senders are strictly increasing, and so are the agent ids of a
+sender's held pairs and parts, and the sample indices of a part.
+
+:func:`inbox_from_wire` treats its input as untrusted and raises
+:class:`~rd2oc_swarm.errors.ProtocolError`, and nothing else, for anything
+that does not validate (the same rules as :meth:`LedgerDelta.from_wire`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping, Sequence
+from types import MappingProxyType
+
+import numpy as np
+
+from ..errors import ProtocolError
+from .ledger import MAX_ID, MAX_SAMPLES, MAX_VERSION, MAX_WIRE_AGENTS, AgentDelta, LedgerDelta
+from .ledger import wire_array as _wire_array
+
+_KEYS = frozenset({"n", "senders", "held", "parts", "idx", "val", "stamp"})
+_I8 = ("<i8",)
+
+
+# ------------------------------------------------------------------ encoding
+def flat_parts(delta: LedgerDelta) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One delta's share of an inbox: ``held`` (2, h), ``parts`` (5, p), ``idx``, ``val``, ``stamp``.
+
+    Computed once per delta and kept on it (a delta relayed to many
+    receivers is flattened once).
+    """
+    cached = delta.__dict__.get("_flat")
+    if cached is not None:
+        return cached
+    held = delta.held
+    held_arr = np.array([sorted(held), [held[q] for q in sorted(held)]], dtype=np.int64).reshape(2, -1)
+    order = sorted(delta.agents)
+    parts = [delta.agents[q] for q in order]
+    table = np.array([[q, a.version, a.since, a.complete, a.n_entries] for q, a in zip(order, parts)],
+                     dtype=np.int64).reshape(-1, 5).T
+    if parts:
+        idx = np.concatenate([a.indices for a in parts]).astype("<i4")
+        val = np.concatenate([a.values for a in parts]).astype("<f8")
+        stamp = np.concatenate([a.stamps for a in parts]).astype("<i8")
+    else:
+        idx, val, stamp = np.zeros(0, "<i4"), np.zeros(0, "<f8"), np.zeros(0, "<i8")
+    cached = (held_arr, np.ascontiguousarray(table), idx, val, stamp)
+    object.__setattr__(delta, "_flat", cached)  # frozen dataclass: a cache, not state
+    return cached
+
+
+def _array(arr: np.ndarray, dtype: str) -> dict:
+    return {"dtype": dtype, "shape": list(arr.shape), "data": np.ascontiguousarray(arr, dtype=dtype).tobytes()}
+
+
+def inbox_to_wire(senders: Sequence[int], deltas: Sequence[LedgerDelta], n_samples: int) -> dict:
+    """The deltas of one inbox as one flat map of msgpack-able types (see the module docstring).
+
+    Parameters
+    ----------
+    senders : Sequence[int]
+        Sender ids, strictly increasing.
+    deltas : Sequence[LedgerDelta]
+        The delta each sent, for ``n_samples`` samples.
+    n_samples : int
+    """
+    if len(senders) != len(deltas):
+        raise ValueError(f"senders and deltas: {len(senders)} senders but {len(deltas)} deltas")
+    pieces = [flat_parts(d) for d in deltas]
+    table = np.array([list(senders), [p[0].shape[1] for p in pieces], [p[1].shape[1] for p in pieces]],
+                     dtype=np.int64).reshape(3, -1)
+    if pieces:
+        held = np.concatenate([p[0] for p in pieces], axis=1)
+        parts = np.concatenate([p[1] for p in pieces], axis=1)
+        idx, val, stamp = (np.concatenate([p[k] for p in pieces]) for k in (2, 3, 4))
+    else:
+        held, parts = np.zeros((2, 0), np.int64), np.zeros((5, 0), np.int64)
+        idx, val, stamp = np.zeros(0, "<i4"), np.zeros(0, "<f8"), np.zeros(0, "<i8")
+    return {
+        "n": int(n_samples),
+        "senders": _array(table, "<i8"),
+        "held": _array(held, "<i8"),
+        "parts": _array(parts, "<i8"),
+        "idx": _array(idx, "<i4"),
+        "val": _array(val, "<f8"),
+        "stamp": _array(stamp, "<i8"),
+    }
+
+
+# ------------------------------------------------------------------ decoding
+def _first(bad: np.ndarray) -> int:
+    return int(np.flatnonzero(bad)[0])
+
+
+def _segments(counts: np.ndarray, total: int, name: str, where: str) -> np.ndarray:
+    """Start offsets of consecutive segments of ``counts`` (>= 0, summing to ``total``), shape [len + 1]."""
+    if (counts < 0).any():
+        raise ProtocolError(f"{where}: {name}[{_first(counts < 0)}] is negative")
+    ptr = np.zeros(counts.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    if ptr[-1] != total:
+        raise ProtocolError(f"{where}: {name} add up to {int(ptr[-1])}, but there are {total}")
+    return ptr
+
+
+def _increasing_within(values: np.ndarray, ptr: np.ndarray) -> np.ndarray:
+    """Positions ``j`` where ``values[j] <= values[j - 1]`` inside one segment (bool, shape [len])."""
+    bad = np.zeros(values.shape[0], dtype=bool)
+    if values.shape[0] > 1:
+        bad[1:] = values[1:] <= values[:-1]
+        bad[ptr[:-1][ptr[:-1] < values.shape[0]]] = False  # a segment's first element has no predecessor
+    return bad
+
+
+def inbox_from_wire(obj: object, n_samples: int, max_senders: int) -> list[tuple[int, LedgerDelta]]:
+    """Decode and validate an untrusted :func:`inbox_to_wire` map.
+
+    Parameters
+    ----------
+    obj : object
+        What msgpack decoded.
+    n_samples : int
+        The receiver's number of samples; the inbox must match it.
+    max_senders : int
+        Most deltas accepted.
+
+    Returns
+    -------
+    list of (int, LedgerDelta)
+        ``(sender, delta)`` in increasing sender id; each delta's ``origin``
+        is its sender.
+
+    Raises
+    ------
+    ProtocolError
+        For anything that does not validate.
+    """
+    try:
+        return _from_wire(obj, n_samples, max_senders)
+    except ProtocolError:
+        raise
+    except Exception as exc:  # noqa: BLE001 -- untrusted input: one error type out
+        raise ProtocolError(f"inbox: malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _from_wire(obj: object, n_samples: int, max_senders: int) -> list[tuple[int, LedgerDelta]]:
+    where = "inbox"
+    if not isinstance(obj, dict):
+        raise ProtocolError(f"{where}: expected a map, got {type(obj).__name__}")
+    if set(obj) != _KEYS:
+        raise ProtocolError(f"{where}: expected keys {sorted(_KEYS)}, got {sorted(map(repr, obj))}")
+    n = obj["n"]
+    if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_SAMPLES:
+        raise ProtocolError(f"{where}.n: expected a number of samples in [0, {MAX_SAMPLES}], got {n!r:.40}")
+    senders = _wire_array(obj["senders"], f"{where}.senders", _I8, 3, max_senders)
+    m = senders.shape[1]
+    if n != n_samples and m:  # (an empty inbox is for any number of samples)
+        raise ProtocolError(f"{where}.n: the inbox is for {n} samples, this ledger has {n_samples}")
+    max_parts = m * MAX_WIRE_AGENTS
+    held = _wire_array(obj["held"], f"{where}.held", _I8, 2, max_parts)
+    parts = _wire_array(obj["parts"], f"{where}.parts", _I8, 5, max_parts)
+    e_max = max(parts.shape[1], 1) * n
+    idx = _wire_array(obj["idx"], f"{where}.idx", ("<i4", "<i8"), None, e_max)
+    val = _wire_array(obj["val"], f"{where}.val", ("<f8",), None, e_max)
+    stamp = _wire_array(obj["stamp"], f"{where}.stamp", _I8, None, e_max)
+    n_entries = idx.shape[0]
+    if not val.shape[0] == stamp.shape[0] == n_entries:
+        raise ProtocolError(f"{where}: idx, val and stamp differ in length ({n_entries}, {val.shape[0]}, {stamp.shape[0]})")
+
+    ids = senders[0]
+    if ((ids < 0) | (ids > MAX_ID)).any():
+        raise ProtocolError(f"{where}.senders[0, {_first((ids < 0) | (ids > MAX_ID))}]: not an agent id in [0, {MAX_ID}]")
+    if m > 1 and (ids[1:] <= ids[:-1]).any():
+        raise ProtocolError(f"{where}.senders[0]: senders must be strictly increasing (one delta each)")
+    held_ptr = _segments(senders[1], held.shape[1], "held counts (senders[1])", where)
+    part_ptr = _segments(senders[2], parts.shape[1], "entry counts (senders[2])", where)
+
+    h_id, h_version = held
+    bad = (h_id < 0) | (h_id > MAX_ID) | _increasing_within(h_id, held_ptr)
+    if bad.any():
+        raise ProtocolError(f"{where}.held[0, {_first(bad)}]: expected strictly increasing agent ids in [0, {MAX_ID}] per sender")
+    bad = (h_version < 0) | (h_version > MAX_VERSION)
+    if bad.any():
+        raise ProtocolError(f"{where}.held[1, {_first(bad)}]: expected a version in [0, {MAX_VERSION}]")
+
+    q, version, since, complete, counts = parts
+    bad = (q < 0) | (q > MAX_ID) | _increasing_within(q, part_ptr)
+    if bad.any():
+        raise ProtocolError(f"{where}.parts[0, {_first(bad)}]: expected strictly increasing agent ids in [0, {MAX_ID}] per sender")
+    for row, name, arr in ((1, "version", version), (2, "since", since), (3, "complete", complete)):
+        bad = (arr < 0) | (arr > MAX_VERSION)
+        if bad.any():
+            raise ProtocolError(f"{where}.parts[{row}, {_first(bad)}]: {name} not in [0, {MAX_VERSION}]")
+    if (complete > version).any():
+        p = _first(complete > version)
+        raise ProtocolError(f"{where}.parts[3, {p}]: complete {int(complete[p])} exceeds version {int(version[p])}")
+    if (counts > n).any():
+        raise ProtocolError(f"{where}.parts[4, {_first(counts > n)}]: more entries than the {n} samples")
+    entry_ptr = _segments(counts, n_entries, "entry counts (parts[4])", where)
+
+    idx = idx.astype(np.int64)
+    bad = (idx < 0) | (idx >= n) | _increasing_within(idx, entry_ptr)
+    if bad.any():
+        j = _first(bad)
+        raise ProtocolError(f"{where}.idx[{j}]: {int(idx[j])} is not a sample index in [0, {n}) increasing within its part")
+    bad = ~np.isfinite(val) | (val < 0)
+    if bad.any():
+        j = _first(bad)
+        raise ProtocolError(f"{where}.val[{j}]: expected finite consumed mass >= 0, got {float(val[j])!r}")
+    lo, hi = np.repeat(since, counts), np.repeat(version, counts)
+    bad = (stamp <= lo) | (stamp > hi)
+    if bad.any():
+        j = _first(bad)
+        raise ProtocolError(f"{where}.stamp[{j}]: {int(stamp[j])} is not in (since, version] = ({int(lo[j])}, {int(hi[j])}]")
+
+    for arr in (idx, val, stamp):
+        arr.flags.writeable = False
+    val = val.astype(np.float64, copy=False)
+    return _deltas(n, ids, held, held_ptr, parts, part_ptr, entry_ptr, idx, val, stamp)
+
+
+class _Held(Mapping):
+    """A sender's ``held`` versions as a read-only mapping over two validated arrays.
+
+    The hot path reads the arrays (``LedgerDelta._sender``); the dict is
+    built only if someone asks for the mapping.
+    """
+
+    __slots__ = ("_ids", "_versions", "_dict")
+
+    def __init__(self, ids: np.ndarray, versions: np.ndarray) -> None:
+        self._ids, self._versions, self._dict = ids, versions, None
+
+    def _d(self) -> dict[int, int]:
+        if self._dict is None:
+            self._dict = dict(zip(self._ids.tolist(), self._versions.tolist()))
+        return self._dict
+
+    def __getitem__(self, key: int) -> int:
+        return self._d()[key]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._d())
+
+    def __len__(self) -> int:
+        return int(self._ids.shape[0])
+
+    def __repr__(self) -> str:
+        return f"mappingproxy({self._d()!r})"
+
+
+def _deltas(n: int, ids: np.ndarray, held: np.ndarray, held_ptr: np.ndarray, parts: np.ndarray, part_ptr: np.ndarray,
+            entry_ptr: np.ndarray, idx: np.ndarray, val: np.ndarray, stamp: np.ndarray) -> list[tuple[int, LedgerDelta]]:
+    """The validated arrays as one :class:`LedgerDelta` per sender, with their lookup tables filled in."""
+    held_ids, held_versions = held[0], held[1]
+    table = np.ascontiguousarray(parts)
+    p_rows = table.T.tolist()
+    e_ptr = entry_ptr.tolist()
+    out = []
+    for k, (sender, h0, h1, p0, p1) in enumerate(zip(ids.tolist(), held_ptr[:-1].tolist(), held_ptr[1:].tolist(),
+                                                     part_ptr[:-1].tolist(), part_ptr[1:].tolist())):
+        agents = {}
+        for p in range(p0, p1):
+            agent, version, since, complete, _ = p_rows[p]
+            lo, hi = e_ptr[p], e_ptr[p + 1]
+            agents[agent] = AgentDelta._make(version, since, complete, idx[lo:hi], val[lo:hi], stamp[lo:hi])
+        delta = object.__new__(LedgerDelta)
+        delta.__dict__.update(
+            n_samples=n,
+            agents=MappingProxyType(agents),
+            origin=sender,
+            held=_Held(held_ids[h0:h1], held_versions[h0:h1]),
+            # what merge_many would compute from the fields above
+            _table=(table[:, p0:p1], list(agents.items())),
+        )
+        if h1 > h0:  # (without held, a sender's versions come from its parts: left to LedgerDelta)
+            delta.__dict__["_sender"] = (held_ids[h0:h1], held_versions[h0:h1])
+        out.append((sender, delta))
+    return out

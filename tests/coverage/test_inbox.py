@@ -1,0 +1,128 @@
+"""The flat inbox: exact round trips against the per-delta wire form, and only ProtocolError on bad input."""
+
+from __future__ import annotations
+
+import copy
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from rd2oc_swarm.coverage.inbox import inbox_from_wire, inbox_to_wire
+from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
+from rd2oc_swarm.errors import ProtocolError
+
+N = 12
+SETTINGS = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@st.composite
+def heard(draw: st.DrawFn) -> tuple[list[int], list[LedgerDelta]]:
+    """What an agent hears in a tick: deltas of a few agents that consumed and gossiped."""
+    n_agents = draw(st.integers(1, 5))
+    ledgers = [Ledger(i, np.full(N, 1.0 / N)) for i in range(n_agents)]
+    for _ in range(draw(st.integers(0, 12))):
+        i = draw(st.integers(0, n_agents - 1))
+        if draw(st.booleans()):
+            idx = draw(st.lists(st.integers(0, N - 1), min_size=1, max_size=4, unique=True))
+            ledgers[i].record(np.array(sorted(idx)), np.full(len(idx), 1e-3))
+        else:
+            j = draw(st.integers(0, n_agents - 1))
+            ledgers[j].merge(ledgers[i].delta(ledgers[j].versions() if draw(st.booleans()) else None))
+    senders = sorted(draw(st.lists(st.integers(0, n_agents - 1), unique=True)))
+    deltas = []
+    for s in senders:
+        mode = draw(st.sampled_from(["all", "for", "alone"]))
+        if mode == "all":
+            d = ledgers[s].delta()
+        elif mode == "for":
+            d = ledgers[s].delta_for([ledgers[k].versions() for k in range(n_agents) if k != s])
+        else:
+            d = ledgers[s].delta_for([])
+        deltas.append(d)
+    return senders, deltas
+
+
+def through_msgpack(obj: dict) -> dict:
+    return msgpack.unpackb(msgpack.packb(obj, use_bin_type=True), raw=False)
+
+
+@SETTINGS
+@given(h=heard())
+def test_round_trip_gives_each_senders_delta_exactly(h):
+    senders, deltas = h
+    out = inbox_from_wire(through_msgpack(inbox_to_wire(senders, deltas, N)), N, 64)
+    assert [s for s, _ in out] == senders
+    for (s, got), want in zip(out, deltas):
+        assert got.origin == s
+        assert got.to_wire() == want.to_wire()
+        assert got.sender_versions == want.sender_versions
+        assert got.n_entries == want.n_entries
+
+
+@SETTINGS
+@given(h=heard(), owner=st.integers(0, 4))
+def test_decoded_inbox_merges_and_reports_as_the_deltas_do(h, owner):
+    """The tables the decoder fills in give the same merge and the same next delta."""
+    senders, deltas = h
+    decoded = [d for _, d in inbox_from_wire(through_msgpack(inbox_to_wire(senders, deltas, N)), N, 64)]
+    a, b = Ledger(owner, np.full(N, 1.0 / N)), Ledger(owner, np.full(N, 1.0 / N))
+    a.record(np.array([0]), np.array([1e-3]))
+    b.record(np.array([0]), np.array([1e-3]))
+    assert a.merge_many(decoded) == b.merge_many(deltas)
+    assert a.belief().tobytes() == b.belief().tobytes()
+    assert a.versions() == b.versions()
+    assert a.delta_for_heard(decoded).to_wire() == b.delta_for_heard(deltas).to_wire()
+
+
+def valid_wire() -> dict:
+    led = Ledger(2, np.full(N, 1.0 / N))
+    led.record(np.array([1, 5]), np.array([1e-3, 2e-3]))
+    other = Ledger(4, np.full(N, 1.0 / N))
+    other.record(np.array([3]), np.array([1e-3]))
+    other.merge(led.delta())
+    return through_msgpack(inbox_to_wire([2, 4], [led.delta(), other.delta()], N))
+
+
+leaf = st.none() | st.booleans() | st.integers(-(2**64), 2**64) | st.floats() | st.binary(max_size=40) | st.text(max_size=5)
+
+
+@SETTINGS
+@given(data=st.data())
+def test_any_mutation_gives_a_protocol_error_or_a_valid_inbox(data):
+    obj = valid_wire()
+    key = data.draw(st.sampled_from(sorted(obj)))
+    if isinstance(obj[key], dict) and data.draw(st.booleans()):
+        sub = data.draw(st.sampled_from(sorted(obj[key])))
+        if sub == "data" and data.draw(st.booleans()):
+            raw = bytearray(obj[key]["data"])
+            if raw:
+                pos = data.draw(st.integers(0, len(raw) - 1))
+                raw[pos] = data.draw(st.integers(0, 255))
+            obj[key]["data"] = bytes(raw) if data.draw(st.booleans()) else bytes(raw[: len(raw) // 2])
+        else:
+            obj[key][sub] = data.draw(leaf | st.lists(st.integers(-3, 2**33), max_size=3))
+    else:
+        obj[key] = data.draw(leaf)
+    try:
+        out = inbox_from_wire(obj, N, 64)
+    except ProtocolError:
+        return
+    for _, d in out:  # whatever got through is a delta a ledger can take
+        assert d.n_samples == N
+        copy.deepcopy(Ledger(9, np.full(N, 1.0 / N))).merge(d)
+
+
+def test_the_receiver_checks_the_number_of_samples_and_senders():
+    with pytest.raises(ProtocolError, match=f"inbox.n: the inbox is for {N} samples, this ledger has 7"):
+        inbox_from_wire(valid_wire(), 7, 64)
+    with pytest.raises(ProtocolError, match=r"inbox.senders.shape: expected a length in \[0, 1\]"):
+        inbox_from_wire(valid_wire(), N, 1)
+    assert inbox_from_wire(through_msgpack(inbox_to_wire([], [], 0)), N, 64) == []
+
+
+def test_mismatched_senders_and_deltas_are_a_caller_error():
+    with pytest.raises(ValueError, match="2 senders but 1 deltas"):
+        inbox_to_wire([1, 2], [Ledger(1, np.ones(3)).delta()], 3)
