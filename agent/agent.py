@@ -63,6 +63,7 @@ import numpy as np
 from rd2oc_swarm import auth, bus, keys, protocol
 from rd2oc_swarm.argtypes import niceness
 from rd2oc_swarm.control.rd2oc import AgentController
+from rd2oc_swarm.coverage.inbox import Inbox
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
 from rd2oc_swarm.launcher import NO_SHM, quiet_gc
 from rd2oc_swarm.scenario import parse_scenario
@@ -124,12 +125,12 @@ class AgentCore:
         self.stale = 0
         self.last_error = ""
 
-    def decode(self, payload: bytes) -> protocol.StateMsg | None:
-        """A state that validates and moves time forward, or None (counted)."""
+    def decode(self, payload: bytes) -> tuple[protocol.StateMsg, Inbox] | None:
+        """A state that validates and moves time forward, with its inbox kept flat; or None (counted)."""
         try:
             if self.key is not None:
                 _, payload = protocol.decode_signed(payload, "state", self.swarm, self._key, self.agent_id)
-            msg = protocol.decode_state(payload, self.swarm, self.agent_id, self.n, self.n_samples)
+            msg, inbox = protocol.decode_state_flat(payload, self.swarm, self.agent_id, self.n, self.n_samples)
             with np.errstate(over="ignore", invalid="ignore"):  # huge coordinates: refused below, quietly
                 self.manifold.check_point(msg.x, "state.x")
                 self.manifold.check_tangent(msg.x, msg.v, "state.v")
@@ -141,7 +142,7 @@ class AgentCore:
             self.stale += 1
             return None
         self.last_tick = msg.tick
-        return msg
+        return msg, inbox
 
     def _key(self, agent_id: int) -> bytes:
         assert self.key is not None
@@ -164,13 +165,13 @@ class AgentCore:
         final : bool
             That state was the final one.
         """
-        states = [m for m in (self.decode(p) for p in payloads) if m is not None]
-        if not states:
+        decoded = [m for m in (self.decode(p) for p in payloads) if m is not None]
+        if not decoded:
             return None, False
         c = self.controller
         # oldest first; each sender's newest delta is what its versions are read from
-        c.incoming([d for s in states for d in s.deltas], check=False)
-        newest = states[-1]
+        c.incoming_inboxes([inbox for _, inbox in decoded])
+        newest = decoded[-1][0]
         if newest.tick > 0:
             c.consume(newest.x)
         u = np.zeros(self.n) if newest.final else c.plan(newest.x, newest.v).u

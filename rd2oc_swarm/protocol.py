@@ -49,7 +49,7 @@ import msgpack
 import numpy as np
 
 from . import auth
-from .coverage.inbox import inbox_from_wire, inbox_to_wire
+from .coverage.inbox import Inbox, decode_inbox, inbox_to_wire
 from .coverage.ledger import LedgerDelta
 from .errors import ProtocolError
 from .keys import MAX_AGENT_ID, validate_agent_id, validate_swarm
@@ -469,17 +469,39 @@ def decode_state(
     n : int or None
         Ambient dimension of ``x`` and ``v`` (None: any up to :data:`MAX_DIM`).
     n_samples : int or None
-        Number of target samples the inbox's deltas must be for (None: each
-        delta is checked against its own ``n``).
+        Number of target samples the inbox's deltas must be for (None: the
+        inbox's own ``n``).
 
     Raises
     ------
     ProtocolError
         For any bad payload, and only it.
     """
+    msg, inbox = decode_state_flat(payload, swarm, agent_id, n, n_samples)
+    entries = tuple(InboxEntry(sender, delta) for sender, delta in inbox.deltas())
+    object.__setattr__(msg, "inbox", entries)
+    return msg
+
+
+def decode_state_flat(
+    payload: bytes, swarm: str, agent_id: int | None, n: int | None, n_samples: int | None = None
+) -> tuple[StateMsg, Inbox]:
+    """:func:`decode_state`, with the inbox kept as one flat :class:`~rd2oc_swarm.coverage.inbox.Inbox`.
+
+    The same validation; the returned message's ``inbox`` is empty and the
+    second value holds the deltas, for
+    :meth:`~rd2oc_swarm.control.rd2oc.AgentController.incoming_inboxes`
+    (an agent's hot path: no delta objects are built).
+
+    Returns
+    -------
+    StateMsg
+        With ``inbox = ()``.
+    Inbox
+    """
     _check_args(swarm, agent_id, n, n_samples)
 
-    def run() -> StateMsg:
+    def run() -> tuple[StateMsg, Inbox]:
         what = "state"
         obj = _unpack(payload, what, swarm)
         mid = _agent_id(_get(obj, "id", what), "state.id")
@@ -495,23 +517,22 @@ def decode_state(
         else:
             expect = n_samples
         try:
-            heard = inbox_from_wire(raw_inbox, expect, MAX_INBOX)
+            inbox = decode_inbox(raw_inbox, expect, MAX_INBOX)
         except ProtocolError as exc:
             raise ProtocolError(f"state.{exc}") from None
-        for sender, _ in heard:
-            if sender > MAX_AGENT_ID:
-                raise ProtocolError(f"state.inbox: sender {sender} is not an agent id in [0, {MAX_AGENT_ID}]")
-        entries = [InboxEntry(sender, delta) for sender, delta in heard]
-        return StateMsg(
+        if len(inbox) and int(inbox.senders[-1]) > MAX_AGENT_ID:
+            raise ProtocolError(f"state.inbox: sender {int(inbox.senders[-1])} is not an agent id in [0, {MAX_AGENT_ID}]")
+        msg = StateMsg(
             swarm=swarm,
             id=mid,
             tick=_int(_get(obj, "tick", what), "state.tick", 0, MAX_TICK),
             t=_float(_get(obj, "t", what), "state.t", 0.0),
             x=x,
             v=v,
-            inbox=tuple(entries),
+            inbox=(),
             final=_bool(_get(obj, "final", what), "state.final"),
         )
+        return msg, inbox
 
     return _guard("state", run)
 
@@ -1225,7 +1246,7 @@ __all__ = [
     "SCHEMA_VERSION", "DTYPES", "MAX_PAYLOAD", "MAX_DIM", "MAX_SAMPLES", "MAX_INBOX", "MAX_AGENTS", "MAX_ADD",
     "MAX_TICK", "MAX_COUNT", "MAX_PID", "MAX_STR", "MAX_SCENARIO_DEPTH", "MODES",
     "InboxEntry", "StateMsg", "ControlMsg", "SetupMsg", "AgentStatus", "StatusReply", "AddRequest", "KillReply",
-    "encode_state", "decode_state", "encode_control", "decode_control", "encode_setup", "decode_setup",
+    "encode_state", "decode_state", "decode_state_flat", "encode_control", "decode_control", "encode_setup", "decode_setup",
     "encode_setup_request", "decode_setup_request", "encode_status_request", "decode_status_request",
     "encode_status_reply", "decode_status_reply", "encode_add_request", "decode_add_request",
     "encode_add_reply", "decode_add_reply", "encode_kill_request", "decode_kill_request",

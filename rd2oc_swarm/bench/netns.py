@@ -176,13 +176,19 @@ class SwarmRun:
                 return f"{self.kind}: launcher {x.name} exited with {x.proc.returncode}:\n{x.tail()}"
         return None
 
-    def wait_status(self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str) -> dict[str, Any]:
-        """Poll the world's status every 50 ms until ``pred``; :class:`BenchError` after ``timeout`` s."""
+    def wait_status(self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str,
+                    or_ended: bool = False) -> dict[str, Any] | None:
+        """Poll the world's status every 50 ms until ``pred``; :class:`BenchError` after ``timeout`` s.
+
+        With ``or_ended``, None once every launcher has exited 0 (the run ended first).
+        """
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             problem = self._failed()
             if problem:
                 raise BenchError(problem)
+            if or_ended and all(x.proc.poll() == 0 for x in self.launchers):
+                return None
             s = self.status()
             if s is not None and pred(s):
                 return s
@@ -280,8 +286,12 @@ def tick_run(kind: str, base: Path, scenario_args: Sequence[str], agents: int, t
         if delay_ms is not None:
             run.add_delay(delay_ms)
         t0 = run.start()
-        first = run.wait_status(lambda s: s["tick"] >= 1, timeout, "the first tick")
-        c0, k0 = run.counted_bytes(), first["tick"]
+        start_bytes = run.counted_bytes()
+        first = run.wait_status(lambda s: s["tick"] >= 1, timeout, "the first tick", or_ended=True)
+        if first is None:  # a short run can end before the world's first status reply: count from the start
+            c0, k0 = start_bytes, 0
+        else:
+            c0, k0 = run.counted_bytes(), first["tick"]
         run.wait_exit(timeout)
         c1 = run.counted_bytes()
         wall = time.monotonic() - t0

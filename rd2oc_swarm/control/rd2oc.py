@@ -138,6 +138,7 @@ from typing import Any
 import numpy as np
 
 from .._arrays import as_float_array, check_positive_int, check_positive_real, check_shape
+from ..coverage.inbox import Inbox
 from ..coverage.ledger import Ledger, LedgerDelta
 from ..errors import ConfigError, ProtocolError
 from ..manifolds.base import Manifold
@@ -1071,7 +1072,7 @@ class AgentController:
         self._steps = 0
         self._pending = False
         self._mass_at, self._mass = -1, 0.0  # the belief's total mass, at ledger.changes == _mass_at
-        self._heard: list[LedgerDelta] = []
+        self._reports: list[tuple[np.ndarray, np.ndarray]] = []  # what the senders heard last held
         self._cache = _DistanceCache(samples.shape[0], float(weights.max()) if weights.shape[0] else 0.0)
 
     # -------------------------------------------------------------- state
@@ -1167,12 +1168,13 @@ class AgentController:
         """The delta to broadcast: what the neighbours heard last may lack.
 
         :meth:`Ledger.delta_for` against the versions the senders of the
-        last :meth:`incoming` held (:attr:`LedgerDelta.sender_versions`;
+        last :meth:`incoming` (or :meth:`incoming_inboxes`) held
+        (:attr:`LedgerDelta.sender_versions`;
         everything new since the previous call when none). The delta's own
         ``held`` tells its receivers this agent's versions of everyone, so
         that they need not resend what it already holds.
         """
-        return self._ledger.delta_for_heard(self._heard)
+        return self._ledger.delta_for_reports(self._reports)
 
     def incoming(self, deltas: Sequence[LedgerDelta], check: bool = True) -> int:
         """Merge the neighbours' deltas (as merging them in the given order); remember their versions.
@@ -1216,7 +1218,44 @@ class AgentController:
             else:
                 newest.pop(d.origin, None)
                 newest[d.origin] = d
-        self._heard = unnamed + list(newest.values())
+        self._reports = [d._sender for d in unnamed + list(newest.values())]
+        return grown
+
+    def incoming_inboxes(self, inboxes: Sequence[Inbox]) -> int:
+        """:meth:`incoming` for decoded inboxes, oldest first, merged as flat batches.
+
+        The same ledger and the same next :meth:`outgoing` as ``incoming``
+        of their deltas (``Inbox.deltas``) in order, without building them.
+
+        Parameters
+        ----------
+        inboxes : Sequence[Inbox]
+            From :func:`rd2oc_swarm.coverage.inbox.decode_inbox` (validated),
+            for this ledger's number of samples.
+
+        Returns
+        -------
+        int
+            Entries whose value grew, summed over the inboxes.
+
+        Raises
+        ------
+        ProtocolError
+            An inbox for another number of samples.
+        """
+        n = self._ledger.n_samples
+        grown = 0
+        newest: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for box in inboxes:
+            if len(box) == 0:
+                continue
+            if box.n_samples != n:
+                raise ProtocolError(f"inbox: for {box.n_samples} samples, this ledger has {n}")
+            grown += self._ledger.merge_flat(box.parts, box.indices, box.values, box.stamps)
+            for sender, report in zip(box.senders.tolist(), box.reports()):
+                newest.pop(sender, None)
+                newest[sender] = report
+        self._reports = list(newest.values())
         return grown
 
 

@@ -31,6 +31,7 @@ that does not validate (the same rules as :meth:`LedgerDelta.from_wire`).
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
@@ -133,8 +134,63 @@ def _increasing_within(values: np.ndarray, ptr: np.ndarray) -> np.ndarray:
     return bad
 
 
+@dataclass(frozen=True)
+class Inbox:
+    """A decoded, validated inbox: every sender's delta as flat arrays (see the module docstring).
+
+    Attributes
+    ----------
+    n_samples : int
+    senders : ndarray of int64, shape=[m]
+        Sender ids, strictly increasing.
+    held : ndarray of int64, shape=[2, H]
+        Every sender's held pairs in turn (agent id, version).
+    held_ptr : ndarray of int64, shape=[m + 1]
+        Sender ``k``'s held pairs are columns ``held_ptr[k]:held_ptr[k + 1]``.
+    parts : ndarray of int64, shape=[5, P]
+        Every sender's agent entries in turn (agent, version, since, complete, entries).
+    part_ptr : ndarray of int64, shape=[m + 1]
+    indices, values, stamps : ndarray, shape=[E]
+        The entries, part after part (int64, float64, int64; read-only).
+    """
+
+    n_samples: int
+    senders: np.ndarray
+    held: np.ndarray
+    held_ptr: np.ndarray
+    parts: np.ndarray
+    part_ptr: np.ndarray
+    indices: np.ndarray
+    values: np.ndarray
+    stamps: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.senders.shape[0])
+
+    def reports(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per sender, in order, the versions it held: ``(agent ids, versions)``, int64 arrays."""
+        ptr = self.held_ptr.tolist()
+        ids, versions = self.held[0], self.held[1]
+        out = []
+        for k in range(len(self)):
+            lo, hi = ptr[k], ptr[k + 1]
+            if hi > lo:
+                out.append((ids[lo:hi], versions[lo:hi]))
+            else:  # a sender without held reports what its parts are complete to, as LedgerDelta does
+                p0, p1 = int(self.part_ptr[k]), int(self.part_ptr[k + 1])
+                out.append((np.ascontiguousarray(self.parts[0, p0:p1]), np.ascontiguousarray(self.parts[3, p0:p1])))
+        return out
+
+    def deltas(self) -> list[tuple[int, LedgerDelta]]:
+        """``(sender, delta)`` per sender, each delta exactly the one it sent (its origin the sender)."""
+        entry_ptr = np.zeros(self.parts.shape[1] + 1, dtype=np.int64)
+        np.cumsum(self.parts[4], out=entry_ptr[1:])
+        return _deltas(self.n_samples, self.senders, self.held, self.held_ptr, self.parts, self.part_ptr, entry_ptr,
+                       self.indices, self.values, self.stamps)
+
+
 def inbox_from_wire(obj: object, n_samples: int, max_senders: int) -> list[tuple[int, LedgerDelta]]:
-    """Decode and validate an untrusted :func:`inbox_to_wire` map.
+    """Decode and validate an untrusted :func:`inbox_to_wire` map into one delta per sender.
 
     Parameters
     ----------
@@ -156,6 +212,20 @@ def inbox_from_wire(obj: object, n_samples: int, max_senders: int) -> list[tuple
     ProtocolError
         For anything that does not validate.
     """
+    return decode_inbox(obj, n_samples, max_senders).deltas()
+
+
+def decode_inbox(obj: object, n_samples: int, max_senders: int) -> Inbox:
+    """Decode and validate an untrusted :func:`inbox_to_wire` map, keeping it flat.
+
+    Parameters and errors as for :func:`inbox_from_wire`; this is its first
+    half, for a receiver that merges the batch as it is
+    (:meth:`~rd2oc_swarm.coverage.ledger.Ledger.merge_flat`).
+
+    Returns
+    -------
+    Inbox
+    """
     try:
         return _from_wire(obj, n_samples, max_senders)
     except ProtocolError:
@@ -164,7 +234,7 @@ def inbox_from_wire(obj: object, n_samples: int, max_senders: int) -> list[tuple
         raise ProtocolError(f"inbox: malformed ({type(exc).__name__}: {exc})") from None
 
 
-def _from_wire(obj: object, n_samples: int, max_senders: int) -> list[tuple[int, LedgerDelta]]:
+def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
     where = "inbox"
     if not isinstance(obj, dict):
         raise ProtocolError(f"{where}: expected a map, got {type(obj).__name__}")
@@ -237,7 +307,7 @@ def _from_wire(obj: object, n_samples: int, max_senders: int) -> list[tuple[int,
     for arr in (idx, val, stamp):
         arr.flags.writeable = False
     val = val.astype(np.float64, copy=False)
-    return _deltas(n, ids, held, held_ptr, parts, part_ptr, entry_ptr, idx, val, stamp)
+    return Inbox(n, ids, held, held_ptr, np.ascontiguousarray(parts), part_ptr, idx, val, stamp)
 
 
 class _Held(Mapping):

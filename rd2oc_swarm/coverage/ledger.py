@@ -69,7 +69,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import MappingProxyType
@@ -854,14 +854,30 @@ class Ledger:
         -------
         LedgerDelta
         """
-        if len(heard) == 0:
+        return self.delta_for_reports([d._sender for d in heard])
+
+    def delta_for_reports(self, reports: Sequence[tuple[np.ndarray, np.ndarray]]) -> LedgerDelta:
+        """:meth:`delta_for` neighbours whose versions are given as arrays.
+
+        Parameters
+        ----------
+        reports : Sequence[tuple[ndarray, ndarray]]
+            Per neighbour, the agent ids it reported (int64, shape=[h]) and
+            its version of each (int64, shape=[h]), e.g. a decoded inbox's
+            ``held`` per sender.
+
+        Returns
+        -------
+        LedgerDelta
+        """
+        if len(reports) == 0:
             return self.delta_for([])
         n_rows = len(self._ids)
-        if len(heard) == 1:
-            ids, versions = heard[0]._sender
+        if len(reports) == 1:
+            ids, versions = reports[0]
         else:
-            ids = np.concatenate([d._sender[0] for d in heard])
-            versions = np.concatenate([d._sender[1] for d in heard])
+            ids = np.concatenate([r[0] for r in reports])
+            versions = np.concatenate([r[1] for r in reports])
         pos = np.searchsorted(self._ids_arr, ids)
         np.minimum(pos, n_rows - 1, out=pos)
         mine = self._ids_arr[pos] == ids
@@ -870,7 +886,7 @@ class Ledger:
         lowest = np.full(n_rows, _NO_ENTRIES, dtype=np.int64)
         np.minimum.at(lowest, pos, versions)
         heard_by = np.bincount(pos, minlength=n_rows)
-        since = np.where(heard_by == len(heard), lowest, 0)
+        since = np.where(heard_by == len(reports), lowest, 0)
         out = self._delta(self._check_since(self._relayed(since.tolist())))
         self._last_delta_for = dict(self._versions)
         return out
@@ -947,6 +963,53 @@ class Ledger:
         if not news:
             return 0
         starts = list(itertools.accumulate([0] + [t[0].shape[1] for t in tables]))
+
+        def part(i: int) -> AgentDelta:
+            k = bisect.bisect_right(starts, i) - 1
+            return tables[k][1][i - starts[k]][1]
+
+        return self._merge_news(news, table, part)
+
+    def merge_flat(self, table: np.ndarray, indices: np.ndarray, values: np.ndarray, stamps: np.ndarray) -> int:
+        """:meth:`merge_many` of deltas given as one flat, validated batch (a decoded inbox).
+
+        Parameters
+        ----------
+        table : ndarray of int64, shape=[5, P]
+            The deltas' agent entries in merge order, one column each: agent
+            ``q``, ``version``, ``since``, ``complete``, number of entries.
+        indices, values, stamps : ndarray, shape=[E]
+            Their entries, column after column (int64, float64, int64).
+
+        Returns
+        -------
+        int
+            Number of distinct entries whose value grew.
+
+        Notes
+        -----
+        No validation: the batch comes from
+        :func:`rd2oc_swarm.coverage.inbox.decode_inbox`. The result is the
+        ledger that :meth:`merge_many` of the same deltas gives (a property
+        test checks it).
+        """
+        if table.shape[1] == 0:
+            return 0
+        news = _news(table, self._ids_arr, self._ver_arr)
+        if not news:
+            return 0
+        ptr = [0, *itertools.accumulate(table[4].tolist())]
+        version, since, complete = table[1], table[2], table[3]
+
+        def part(i: int) -> AgentDelta:
+            lo, hi = ptr[i], ptr[i + 1]
+            return AgentDelta._make(int(version[i]), int(since[i]), int(complete[i]), indices[lo:hi], values[lo:hi],
+                                    stamps[lo:hi])
+
+        return self._merge_news(news, table, part)
+
+    def _merge_news(self, news: list[int], table: np.ndarray, part: Callable[[int], AgentDelta]) -> int:
+        """Merge the agent entries ``news`` (columns of ``table``, in order; ``part(i)`` gives column ``i``'s)."""
         # In the given order, as merging one by one would (an earlier entry may make a later one old).
         versions, ranges = self._versions, self._ranges
         parts: list[tuple[int, AgentDelta]] = []
@@ -954,8 +1017,7 @@ class Ledger:
             held = versions.get(q)
             if held is not None and version <= held:
                 continue
-            k = bisect.bisect_right(starts, i) - 1
-            a = tables[k][1][i - starts[k]][1]
+            a = part(i)
             if held is None:
                 self._row(q)
                 versions = self._versions

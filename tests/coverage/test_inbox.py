@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.coverage.inbox import inbox_from_wire, inbox_to_wire
+from rd2oc_swarm.coverage.inbox import decode_inbox, inbox_from_wire, inbox_to_wire
 from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
 from rd2oc_swarm.errors import ProtocolError
 
@@ -126,3 +126,49 @@ def test_the_receiver_checks_the_number_of_samples_and_senders():
 def test_mismatched_senders_and_deltas_are_a_caller_error():
     with pytest.raises(ValueError, match="2 senders but 1 deltas"):
         inbox_to_wire([1, 2], [Ledger(1, np.ones(3)).delta()], 3)
+
+
+def ledger_state(led: Ledger) -> tuple:
+    rows = tuple((q, led.consumed(q).tobytes(), led.stamps(q).tobytes()) for q in led.known_agents)
+    return rows, tuple(sorted(led.versions().items())), led.belief().tobytes()
+
+
+@SETTINGS
+@given(batches=st.lists(heard(), min_size=1, max_size=3), owner=st.integers(0, 4), data=st.data())
+def test_merging_flat_inboxes_is_merging_their_deltas(batches, owner, data):
+    """merge_flat and delta_for_reports on decoded inboxes give exactly merge_many and delta_for_heard
+    on their deltas, for a ledger that already holds some of it."""
+    boxes = [decode_inbox(through_msgpack(inbox_to_wire(s, d, N)), N, 64) for s, d in batches]
+    a, b = Ledger(owner, np.full(N, 1.0 / N)), Ledger(owner, np.full(N, 1.0 / N))
+    for led in (a, b):
+        led.record(np.array([0]), np.array([1e-3]))
+    if data.draw(st.booleans(), label="b holds the first batch already"):
+        for led in (a, b):
+            led.merge_many(batches[0][1])
+    for box, (_, deltas) in zip(boxes, batches):
+        a.merge_flat(box.parts, box.indices, box.values, box.stamps)
+        b.merge_many(deltas)
+        assert ledger_state(a) == ledger_state(b)
+    reports = [r for box in boxes[-1:] for r in box.reports()]
+    heard_last = batches[-1][1]
+    assert a.delta_for_reports(reports).to_wire() == b.delta_for_heard(heard_last).to_wire()
+
+
+@SETTINGS
+@given(h=heard())
+def test_an_inboxs_reports_are_its_senders_versions(h):
+    senders, deltas = h
+    box = decode_inbox(through_msgpack(inbox_to_wire(senders, deltas, N)), N, 64)
+    assert len(box) == len(senders)
+    for (ids, versions), d in zip(box.reports(), deltas):
+        assert dict(zip(ids.tolist(), versions.tolist())) == dict(d.sender_versions)
+
+
+def test_a_sender_without_held_reports_what_its_parts_are_complete_to():
+    from rd2oc_swarm.coverage.ledger import AgentDelta
+
+    d = LedgerDelta(N, {3: AgentDelta(2, 0, 2, np.array([1, 4]), np.array([1e-3, 2e-3]), np.array([1, 2])),
+                        5: AgentDelta(1, 0, 0, np.array([2]), np.array([1e-3]), np.array([1]))})
+    box = decode_inbox(through_msgpack(inbox_to_wire([7], [d], N)), N, 64)
+    ((ids, versions),) = box.reports()
+    assert dict(zip(ids.tolist(), versions.tolist())) == dict(d.sender_versions) == {3: 2, 5: 0}
