@@ -88,11 +88,14 @@ def test_cut_link_stalls_that_hosts_agents_and_they_rejoin(swarm_over, hosts):
         hosts.set_link(0, up=True)
 
     back = sw.wait_status(lambda s: all(agent(s, i)["alive"] for i in B), 30, "host B's agents back")
-    missed = {i: agent(back, i)["misses"] for i in B}
-    after = sw.wait_status(lambda s: s["tick"] >= back["tick"] + 20, 30, "ticks with host B back")
+    # the first tick or two after the token returns may still miss (the agent asks the world
+    # whether this is still its run before it answers again); from then on, none
+    settled = sw.wait_status(lambda s: s["tick"] >= back["tick"] + 3, 30, "a few ticks with host B back")
+    missed = {i: agent(settled, i)["misses"] for i in B}
+    after = sw.wait_status(lambda s: s["tick"] >= settled["tick"] + 20, 30, "ticks with host B back")
     # present for 20 more ticks without a single new miss: their controls arrive again
     assert all(agent(after, i)["alive"] and agent(after, i)["misses"] == missed[i] for i in B), after["agents"]
-    assert any(agent(after, i)["x"] != agent(back, i)["x"] for i in B), "host B's agents do not move again"
+    assert any(agent(after, i)["x"] != agent(settled, i)["x"] for i in B), "host B's agents do not move again"
 
     sw.stop()
     codes = sw.wait_exit(60)
