@@ -8,7 +8,7 @@ arrays instead, validated in a few vectorized steps whatever their number::
 
     {"n": n_samples,
      "senders": <i8, shape [3, m]>,   # rows: sender id, held pairs, agent entries
-     "held":    <i8, shape [2, H]>,   # rows: agent id, version (each sender's held, in turn)
+     "held":    <i4 or i8, shape [2, H]>,   # rows: agent id, version (each sender's held, in turn)
      "parts":   <i8, shape [5, P]>,   # rows: agent id, version, since, complete, entries
      "idx":     <i4 or i8, shape [E]>,
      "val":     <f8, shape [E]>,
@@ -42,6 +42,8 @@ from .ledger import wire_array as _wire_array
 
 _KEYS = frozenset({"n", "senders", "held", "parts", "idx", "val", "stamp"})
 _I8 = ("<i8",)
+#: ``held`` travels as int32 when every id and version fits (they are small in practice: half the bytes).
+_I4_MAX = 2**31 - 1
 
 
 # ------------------------------------------------------------------ encoding
@@ -101,7 +103,7 @@ def inbox_to_wire(senders: Sequence[int], deltas: Sequence[LedgerDelta], n_sampl
     return {
         "n": int(n_samples),
         "senders": _array(table, "<i8"),
-        "held": _array(held, "<i8"),
+        "held": _array(held, "<i4" if held.size == 0 or int(held.max()) <= _I4_MAX else "<i8"),
         "parts": _array(parts, "<i8"),
         "idx": _array(idx, "<i4"),
         "val": _array(val, "<f8"),
@@ -248,7 +250,7 @@ def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
     if n != n_samples and m:  # (an empty inbox is for any number of samples)
         raise ProtocolError(f"{where}.n: the inbox is for {n} samples, this ledger has {n_samples}")
     max_parts = m * MAX_WIRE_AGENTS
-    held = _wire_array(obj["held"], f"{where}.held", _I8, 2, max_parts)
+    held = _wire_array(obj["held"], f"{where}.held", ("<i4", "<i8"), 2, max_parts).astype(np.int64)
     parts = _wire_array(obj["parts"], f"{where}.parts", _I8, 5, max_parts)
     e_max = max(parts.shape[1], 1) * n
     idx = _wire_array(obj["idx"], f"{where}.idx", ("<i4", "<i8"), None, e_max)

@@ -172,3 +172,15 @@ def test_a_sender_without_held_reports_what_its_parts_are_complete_to():
     box = decode_inbox(through_msgpack(inbox_to_wire([7], [d], N)), N, 64)
     ((ids, versions),) = box.reports()
     assert dict(zip(ids.tolist(), versions.tolist())) == dict(d.sender_versions) == {3: 2, 5: 0}
+
+
+def test_held_travels_as_int32_unless_a_version_needs_int64():
+    from rd2oc_swarm.coverage.ledger import AgentDelta
+
+    for version, dtype in ((5, "<i4"), (2**40, "<i8")):
+        d = LedgerDelta(N, {3: AgentDelta(version, 0, 0, np.array([1]), np.array([1e-3]), np.array([version]))},
+                        origin=3, held={3: version})
+        wire = through_msgpack(inbox_to_wire([3], [d], N))
+        assert wire["held"]["dtype"] == dtype
+        ((_, got),) = inbox_from_wire(wire, N, 64)
+        assert got.to_wire() == d.to_wire()
