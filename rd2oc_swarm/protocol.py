@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -478,9 +479,7 @@ def decode_state(
         For any bad payload, and only it.
     """
     msg, inbox = decode_state_flat(payload, swarm, agent_id, n, n_samples)
-    entries = tuple(InboxEntry(sender, delta) for sender, delta in inbox.deltas())
-    object.__setattr__(msg, "inbox", entries)
-    return msg
+    return dataclasses.replace(msg, inbox=tuple(InboxEntry(sender, delta) for sender, delta in inbox.deltas()))
 
 
 def decode_state_flat(

@@ -90,6 +90,10 @@ class Body:
         Realtime: a control that arrived after its tick, applied at the next.
     done : bool
         The agent reported it has spent its capacity.
+    known : float or None
+        The mass it reported knowing consumed (its latest control's ``known``).
+    rejected : int
+        The states it reported rejecting (its latest control's ``rejected``).
     """
 
     id: int
@@ -107,6 +111,8 @@ class Body:
     inbox: list[InboxEntry] = field(default_factory=list)
     late_u: np.ndarray | None = None
     done: bool = False
+    known: float | None = None
+    rejected: int = 0
 
     @property
     def active(self) -> bool:

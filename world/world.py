@@ -83,7 +83,6 @@ from rd2oc_swarm.scenario import Scenario
 
 from .core import Body, Control, TickResult, WorldCore
 from .recorder import end_record, header_record, tick_record
-from .wire import encode_state
 
 #: Most events (messages, tokens, queries) queued for the main loop; beyond it they are dropped and counted.
 EVENT_QUEUE = 100_000
@@ -176,10 +175,6 @@ class World:
         if keyring is not None and keyring.swarm != self.swarm:
             raise ConfigError(f"keyring: made for swarm {keyring.swarm!r}, not {self.swarm!r}")
         self.keyring = keyring
-        #: per agent, the mass it reported knowing consumed (its latest control's ``known``)
-        self.known: dict[int, float] = {}
-        #: per agent, the states it reported rejecting (its latest control's ``rejected``)
-        self.state_rejections: dict[int, int] = {}
         self._key_files: list[Path] = []
         self.steps = scenario.steps
         self.n = self.core.n
@@ -360,9 +355,9 @@ class World:
             return
         body.pid = msg.pid
         body.done = msg.done
-        self.state_rejections[agent_id] = msg.rejected
+        body.rejected = msg.rejected
         if msg.known is not None:
-            self.known[agent_id] = msg.known
+            body.known = msg.known
         if msg.tick == tick and agent_id in self.awaiting:
             u = np.array(msg.u)
             try:
@@ -456,7 +451,7 @@ class World:
         protocol.decode_status_request(payload, self.swarm)
         agents = [
             protocol.AgentStatus(id=b.id, pid=b.pid, alive=b.alive and not b.killed, misses=b.misses, x=b.x,
-                                 rejected=self.state_rejections.get(b.id, 0))
+                                 rejected=b.rejected)
             for b in self.core.bodies.values()
             if b.set_up or b.joined_at is not None or b.id in self.children
         ]
@@ -472,7 +467,7 @@ class World:
             "coverage": float(1.0 - self.core.team_belief.sum() / self.core.beta0.sum()),
             # per agent: mass it consumed (the world's mirror of its own row), mass it knows consumed (its report)
             "ledgers": [
-                {"id": b.id, "own": float(b.mirror.consumed(b.id).sum()), "known": self.known.get(b.id)}
+                {"id": b.id, "own": float(b.mirror.consumed(b.id).sum()), "known": b.known}
                 for b in self.core.bodies.values() if b.set_up
             ],
         })  # fmt: skip
@@ -588,7 +583,8 @@ class World:
         return pub
 
     def _state_payload(self, body: Body, tick: int, inbox: list, final: bool) -> bytes:
-        payload = encode_state(self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v, inbox, final)
+        payload = protocol.encode_state(protocol.StateMsg(swarm=self.swarm, id=body.id, tick=tick, t=tick * self.core.dt,
+                                                          x=body.x, v=body.v, inbox=tuple(inbox), final=final))
         return self._sign(payload, "state", body.id)
 
     def _publish_state(self, body: Body, tick: int, inbox: list, final: bool) -> None:

@@ -30,9 +30,8 @@ that does not validate (the same rules as :meth:`LedgerDelta.from_wire`).
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from types import MappingProxyType
 
 import numpy as np
 
@@ -312,61 +311,19 @@ def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
     return Inbox(n, ids, held, held_ptr, np.ascontiguousarray(parts), part_ptr, idx, val, stamp)
 
 
-class _Held(Mapping):
-    """A sender's ``held`` versions as a read-only mapping over two validated arrays.
-
-    The hot path reads the arrays (``LedgerDelta._sender``); the dict is
-    built only if someone asks for the mapping.
-    """
-
-    __slots__ = ("_ids", "_versions", "_dict")
-
-    def __init__(self, ids: np.ndarray, versions: np.ndarray) -> None:
-        self._ids, self._versions, self._dict = ids, versions, None
-
-    def _d(self) -> dict[int, int]:
-        if self._dict is None:
-            self._dict = dict(zip(self._ids.tolist(), self._versions.tolist()))
-        return self._dict
-
-    def __getitem__(self, key: int) -> int:
-        return self._d()[key]
-
-    def __iter__(self) -> Iterator[int]:
-        return iter(self._d())
-
-    def __len__(self) -> int:
-        return int(self._ids.shape[0])
-
-    def __repr__(self) -> str:
-        return f"mappingproxy({self._d()!r})"
-
-
 def _deltas(n: int, ids: np.ndarray, held: np.ndarray, held_ptr: np.ndarray, parts: np.ndarray, part_ptr: np.ndarray,
             entry_ptr: np.ndarray, idx: np.ndarray, val: np.ndarray, stamp: np.ndarray) -> list[tuple[int, LedgerDelta]]:
-    """The validated arrays as one :class:`LedgerDelta` per sender, with their lookup tables filled in."""
-    held_ids, held_versions = held[0], held[1]
-    table = np.ascontiguousarray(parts)
-    p_rows = table.T.tolist()
+    """The validated arrays as one :class:`LedgerDelta` per sender."""
+    h_ids, h_versions = held[0].tolist(), held[1].tolist()
+    p_rows = parts.T.tolist()
     e_ptr = entry_ptr.tolist()
     out = []
-    for k, (sender, h0, h1, p0, p1) in enumerate(zip(ids.tolist(), held_ptr[:-1].tolist(), held_ptr[1:].tolist(),
-                                                     part_ptr[:-1].tolist(), part_ptr[1:].tolist())):
+    for sender, h0, h1, p0, p1 in zip(ids.tolist(), held_ptr[:-1].tolist(), held_ptr[1:].tolist(),
+                                      part_ptr[:-1].tolist(), part_ptr[1:].tolist()):
         agents = {}
         for p in range(p0, p1):
             agent, version, since, complete, _ = p_rows[p]
             lo, hi = e_ptr[p], e_ptr[p + 1]
             agents[agent] = AgentDelta._make(version, since, complete, idx[lo:hi], val[lo:hi], stamp[lo:hi])
-        delta = object.__new__(LedgerDelta)
-        delta.__dict__.update(
-            n_samples=n,
-            agents=MappingProxyType(agents),
-            origin=sender,
-            held=_Held(held_ids[h0:h1], held_versions[h0:h1]),
-            # what merge_many would compute from the fields above
-            _table=(table[:, p0:p1], list(agents.items())),
-        )
-        if h1 > h0:  # (without held, a sender's versions come from its parts: left to LedgerDelta)
-            delta.__dict__["_sender"] = (held_ids[h0:h1], held_versions[h0:h1])
-        out.append((sender, delta))
+        out.append((sender, LedgerDelta(n, agents, sender, dict(zip(h_ids[h0:h1], h_versions[h0:h1])))))
     return out

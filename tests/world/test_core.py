@@ -123,20 +123,26 @@ def test_place_refuses_a_point_of_the_wrong_dimension():
 
 
 @pytest.mark.parametrize("name", ["sphere", "paper"])
-def test_the_fast_state_encoding_is_the_protocols(name):
+def test_a_relayed_delta_flattened_once_encodes_as_a_fresh_one(name):
+    """The world relays one delta to many receivers; the arrays kept on it after the first encoding
+    give the bytes a fresh copy of the delta gives."""
     from rd2oc_swarm import protocol
     from rd2oc_swarm.protocol import InboxEntry
-    from world.wire import encode_state
 
     sc = small(name, agents=5, samples=60, steps=6, seed=3)
     core, _, agents = drive(sc)
     deltas = {j: a.controller.ledger.delta() for j, a in agents.items()}
     assert all(d.n_entries for d in deltas.values())
+
+    def encoded(i, b, entries, final):
+        return protocol.encode_state(protocol.StateMsg(swarm="unit", id=i, tick=7, t=0.7, x=b.x, v=b.v,
+                                                       inbox=tuple(entries), final=final))
+
     for i, b in core.bodies.items():
         inbox = [InboxEntry(j, d) for j, d in sorted(deltas.items()) if j != i]
         for final in (False, True):
             for entries in (inbox, inbox[:1], []):
-                slow = protocol.encode_state(protocol.StateMsg(swarm="unit", id=i, tick=7, t=0.7, x=b.x, v=b.v,
-                                                               inbox=tuple(entries), final=final))
-                assert encode_state("unit", i, 7, 0.7, b.x, b.v, entries, final) == slow
-                assert encode_state("unit", i, 7, 0.7, b.x, b.v, entries, final) == slow  # from the cache
+                fresh = [InboxEntry(e.sender, LedgerDelta(e.delta.n_samples, e.delta.agents, e.delta.origin,
+                                                          e.delta.held)) for e in entries]
+                assert encoded(i, b, entries, final) == encoded(i, b, fresh, final)
+                assert encoded(i, b, entries, final) == encoded(i, b, fresh, final)  # from the cache
