@@ -1,9 +1,16 @@
 """Starting, watching and ending the swarm's processes; the admin requests of the CLI.
 
-Every child (router, world, agents) is started with :func:`spawn`: a fresh
-interpreter through ``subprocess`` (never a fork of a process that holds a
-zenoh session), in its own session and process group
-(``start_new_session=True``), so a Ctrl-C in the terminal reaches only the
+The router and the world are started with :func:`spawn`: a fresh
+interpreter through ``subprocess``, in its own session and process group
+(``start_new_session=True``). The agents are started the same way with
+``--agent-start exec``; by default (``fork``) they are forked from one
+:class:`AgentStarter` (``python -m agent.starter``), a process that imported
+an agent's code once and never opens a zenoh session, so no process that
+holds a session is ever forked (``shared/notes/zenoh.md``: such a fork
+hangs). A forked agent also gets its own session and process group, its log,
+and the command line ``spawn`` would have run; the launcher watches it
+through :class:`ForkedAgent`, which answers like the ``subprocess.Popen``
+of a spawned one. A Ctrl-C in the terminal therefore reaches only the
 launcher, which then ends the children in order and by process group:
 SIGINT, then SIGTERM, then SIGKILL, each after a timeout
 (:func:`stop_processes`). Children write their output to log files in the
@@ -21,6 +28,7 @@ and ``stop``.
 from __future__ import annotations
 
 import contextlib
+import errno
 import importlib.util
 import json
 import os
@@ -29,13 +37,15 @@ import argparse
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .argtypes import non_negative_int, positive_int, seconds  # noqa: F401  (seconds: re-exported for the CLIs)
-from typing import Any
+from typing import Any, Protocol
 
 #: The pieces ``rd2oc-swarm launch`` can start (``--pieces``), in the order it starts them.
 PIECES = ("router", "world", "agents")
@@ -51,6 +61,12 @@ NO_SHM = (("transport/shared_memory/enabled", "false"),)
 #: Nice value added to agents started on the world's host (by ``launch`` with the world, or by the
 #: world on ``add``): on a host shared by many agents the world, the one clock, gets the CPU first.
 AGENT_NICE = 5
+#: How ``rd2oc-swarm launch`` starts its agents (``--agent-start``): forked from an
+#: :class:`AgentStarter` (the default), or each a fresh interpreter through :func:`spawn`.
+AGENT_STARTS = ("fork", "exec")
+#: The exit code of a forked agent that ended after its starter died: its real code went to
+#: whoever reaped it, not to the launcher.
+UNKNOWN_EXIT = 255
 
 
 def quiet_gc() -> None:
@@ -104,6 +120,19 @@ def python_module(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
 
+class ChildProcess(Protocol):
+    """What the launcher's helpers use of a child: :class:`subprocess.Popen` or :class:`ForkedAgent`."""
+
+    pid: int
+    returncode: int | None
+
+    def poll(self) -> int | None: ...
+
+    def wait(self, timeout: float | None = None) -> int: ...
+
+    def send_signal(self, sig: int) -> None: ...
+
+
 def spawn(cmd: Sequence[str], log_path: str | os.PathLike | None, env: dict[str, str] | None = None) -> subprocess.Popen:
     """Start ``cmd`` in its own process group, output appended to ``log_path``.
 
@@ -139,7 +168,7 @@ def spawn(cmd: Sequence[str], log_path: str | os.PathLike | None, env: dict[str,
             out.close()
 
 
-def signal_group(proc: subprocess.Popen, sig: int) -> bool:
+def signal_group(proc: ChildProcess, sig: int) -> bool:
     """Send ``sig`` to ``proc``'s process group if it has not been reaped; True if sent."""
     if proc.poll() is not None:
         return False
@@ -153,7 +182,7 @@ def signal_group(proc: subprocess.Popen, sig: int) -> bool:
     return True
 
 
-def stop_processes(procs: Iterable[subprocess.Popen], timeouts: Sequence[float] = STOP_TIMEOUTS,
+def stop_processes(procs: Iterable[ChildProcess], timeouts: Sequence[float] = STOP_TIMEOUTS,
                    first: int = signal.SIGINT) -> dict[int, int | None]:
     """End every process of ``procs``: ``first`` (SIGINT), then SIGTERM, then SIGKILL.
 
@@ -179,7 +208,7 @@ def stop_processes(procs: Iterable[subprocess.Popen], timeouts: Sequence[float] 
     return {p.pid: p.poll() for p in procs}
 
 
-def wait_all(procs: Iterable[subprocess.Popen], timeout: float) -> bool:
+def wait_all(procs: Iterable[ChildProcess], timeout: float) -> bool:
     """Wait until every process has exited, up to ``timeout`` seconds; True if they all did."""
     deadline = time.monotonic() + timeout
     for p in procs:
@@ -195,7 +224,10 @@ def pid_runs(pid: int, *words: str) -> bool:
     """Whether process ``pid`` exists and its command line holds every one of ``words``.
 
     Used before signalling a process this one did not start (an agent the
-    world spawned), so that a reused pid is never signalled.
+    world spawned, or a forked agent whose starter died), so that a reused
+    pid is never signalled. The command line is read both as its arguments
+    (NUL-separated) and split on whitespace: a forked agent's is one string
+    (``setproctitle``). A zombie does not run.
     """
     if pid <= 0:
         return False
@@ -206,7 +238,8 @@ def pid_runs(pid: int, *words: str) -> bool:
         return False
     if state == "Z":
         return False
-    args = raw.decode(errors="replace").split("\0")
+    text = raw.decode(errors="replace")
+    args = set(text.split("\0")) | set(text.split())
     return all(w in args for w in words)
 
 
@@ -241,6 +274,282 @@ def agent_command(swarm: str, agent_id: int, connect: Sequence[str], config_file
     for key, value in zenoh_set:
         cmd += ["--zenoh-set", f"{key}={value}"]
     return cmd + list(extra)
+
+
+# ----------------------------------------------------------- forked agents
+class StarterError(RuntimeError):
+    """The agent starter refused a request, did not answer, or is gone."""
+
+
+class AgentStarter:
+    """``python -m agent.starter`` as a child of the launcher, and the agents it forks.
+
+    Started as :func:`spawn` starts a child (own session and process group,
+    :func:`child_env`), with its stderr appended to ``log_path`` and pipes on
+    its stdin (requests) and stdout (answers); the protocol is in
+    :mod:`agent.starter`. A thread of this process reads the answers and the
+    exit reports; requests are sent one at a time, each waiting for its
+    answer.
+
+    Parameters
+    ----------
+    log_path : path
+        The starter's own log (``logs/starter.log``).
+    env : dict or None
+        Its environment, which its agents inherit (default: :func:`child_env`).
+    cmd : Sequence[str] or None
+        The command (default ``python -m agent.starter``).
+
+    Raises
+    ------
+    OSError
+        The process could not be started.
+    """
+
+    def __init__(self, log_path: str | os.PathLike, env: dict[str, str] | None = None,
+                 cmd: Sequence[str] | None = None) -> None:
+        self.log_path = Path(log_path)
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(
+                list(cmd) if cmd is not None else python_module("agent.starter"),
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
+                env=child_env() if env is None else env, start_new_session=True, close_fds=True,
+                text=True, encoding="utf-8", errors="replace",
+            )  # fmt: skip
+        self.pid = self.proc.pid
+        self._cond = threading.Condition()
+        self._ready = False
+        self._eof = False
+        self._broken: str | None = None
+        self._exits: dict[int, int] = {}
+        self._answers: deque[dict[str, Any]] = deque()
+        self._request_lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, name="agent-starter", daemon=True)
+        self._reader.start()
+
+    # ------------------------------------------------------------ reader thread
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                msg = None
+            with self._cond:
+                if not isinstance(msg, dict):
+                    self._broken = f"the agent starter wrote a line that is not a JSON object: {line[:200]!r}"
+                elif "ready" in msg:
+                    self._ready = True
+                elif isinstance(msg.get("exit"), int) and isinstance(msg.get("code"), int):
+                    self._exits[msg["exit"]] = msg["code"]
+                else:
+                    self._answers.append(msg)
+                self._cond.notify_all()
+        with self._cond:
+            self._eof = True
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------ state
+    @property
+    def gone(self) -> bool:
+        """Whether the starter can no longer report its agents' exits (its answers ended)."""
+        with self._cond:
+            return self._eof
+
+    def poll(self) -> int | None:
+        """The starter's exit code, None while it runs."""
+        return self.proc.poll()
+
+    def exit_code(self, pid: int) -> int | None:
+        """The exit code the starter reported for its child ``pid`` (None: not reported)."""
+        with self._cond:
+            return self._exits.get(pid)
+
+    def wait_event(self, timeout: float) -> None:
+        """Wait up to ``timeout`` seconds for the next line from the starter (or its end)."""
+        with self._cond:
+            self._cond.wait(timeout)
+
+    def failure(self) -> str:
+        """Why the starter is not ready or not usable, in words (for an error line)."""
+        rc = self.proc.poll()
+        if rc is not None:
+            return f"(pid {self.pid}) exited: {exit_text(rc)}"
+        if self._broken is not None:
+            return f"(pid {self.pid}) is unusable: {self._broken}"
+        if self.gone:
+            return f"(pid {self.pid}) closed its answers"
+        return f"(pid {self.pid}) did not report ready"
+
+    def wait_ready(self, timeout: float, stop: Callable[[], bool] = lambda: False) -> bool:
+        """Wait for the starter's ready line, up to ``timeout`` seconds or until ``stop()``; True if ready."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not self._ready:
+                if self._eof or self._broken is not None or stop() or time.monotonic() >= deadline:
+                    return False
+                self._cond.wait(0.05)
+            return True
+
+    # ------------------------------------------------------------ requests
+    def request(self, message: dict[str, Any], timeout: float = 15.0) -> dict[str, Any]:
+        """Send one request and return its answer.
+
+        Raises
+        ------
+        StarterError
+            The starter answered with an error (its message), did not answer
+            within ``timeout`` seconds (it is then no longer used), or is gone.
+        """
+        assert self.proc.stdin is not None
+        with self._request_lock:
+            if self._broken is not None:
+                raise StarterError(self._broken)
+            if self.gone:
+                raise StarterError(f"the agent starter {self.failure()}")
+            try:
+                self.proc.stdin.write(json.dumps(message) + "\n")
+                self.proc.stdin.flush()
+            except (BrokenPipeError, ValueError, OSError):
+                raise StarterError(f"the agent starter (pid {self.pid}) no longer reads requests") from None
+            deadline = time.monotonic() + timeout
+            with self._cond:
+                while not self._answers:
+                    if self._eof:
+                        raise StarterError(f"the agent starter {self.failure()}")
+                    if self._broken is not None:
+                        raise StarterError(self._broken)
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        self._broken = f"the agent starter (pid {self.pid}) did not answer within {timeout:g} s"
+                        raise StarterError(self._broken)
+                    self._cond.wait(min(left, 0.05))
+                answer = self._answers.popleft()
+        if "error" in answer:
+            raise StarterError(str(answer["error"]))
+        return answer
+
+    def start(self, argv: Sequence[str], log_path: str | os.PathLike) -> ForkedAgent:
+        """Fork an agent running ``python -m agent ARGV...``, output appended to ``log_path``.
+
+        Raises
+        ------
+        StarterError
+        """
+        Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+        argv = list(argv)
+        answer = self.request({"start": argv, "log": str(Path(log_path).resolve())})
+        pid = answer.get("pid")
+        if not isinstance(pid, int) or pid <= 0:
+            raise StarterError(f"the agent starter answered a start with {answer!r}, not a pid")
+        words = ("agent", "--id", argv[argv.index("--id") + 1]) if "--id" in argv[:-1] else ("agent",)
+        return ForkedAgent(self, pid, python_module("agent", *argv), words)
+
+    def reap(self, pid: int) -> None:
+        """Let the starter reap its exited child ``pid`` (after which the pid may be reused)."""
+        with contextlib.suppress(StarterError):
+            self.request({"reap": pid})
+
+    def close(self, timeout: float = 5.0) -> int | None:
+        """Close the starter's requests (it exits once its children have), then end it if it lingers.
+
+        Returns
+        -------
+        int or None
+            Its exit code (None: still running even after SIGKILL).
+        """
+        with self._request_lock:
+            with contextlib.suppress(OSError, ValueError):
+                assert self.proc.stdin is not None
+                self.proc.stdin.close()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=timeout)
+        if self.proc.poll() is None:
+            stop_processes([self.proc])
+        self._reader.join(timeout=1.0)
+        return self.proc.poll()
+
+
+class ForkedAgent:
+    """An agent forked by an :class:`AgentStarter`, with the part of :class:`subprocess.Popen` the launcher uses.
+
+    Its exit comes from the starter's report (the starter keeps the exited
+    child a zombie until :meth:`poll` sets :attr:`returncode` and asks it to
+    reap, so a pid is never signalled after it could be reused: the thread
+    that polls is the one that signals). If the starter is gone, the agent
+    (now an orphan) counts as running while :func:`pid_runs` finds it with
+    ``words`` on its command line; once it is gone its code is
+    :data:`UNKNOWN_EXIT`.
+
+    Parameters
+    ----------
+    starter : AgentStarter
+    pid : int
+    args : list of str
+        The command line it shows (as :attr:`subprocess.Popen.args`).
+    words : tuple of str
+        What its command line holds (for :func:`pid_runs`).
+    """
+
+    def __init__(self, starter: AgentStarter, pid: int, args: list[str], words: tuple[str, ...]) -> None:
+        self.starter = starter
+        self.pid = pid
+        self.args = args
+        self.words = words
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        """The exit code (negative: the signal that ended it), None while it runs."""
+        if self.returncode is not None:
+            return self.returncode
+        gone = self.starter.gone  # read first: every exit the starter reported before it went is known by then
+        code = self.starter.exit_code(self.pid)
+        if code is not None:
+            self.returncode = code
+            self.starter.reap(self.pid)
+        elif gone and not pid_runs(self.pid, *self.words):
+            self.returncode = UNKNOWN_EXIT
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Wait for the agent to exit; its exit code.
+
+        Raises
+        ------
+        subprocess.TimeoutExpired
+            Still running after ``timeout`` seconds.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            left = 0.05 if deadline is None else deadline - time.monotonic()
+            if left <= 0:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            self.starter.wait_event(min(left, 0.05))
+        return self.returncode  # type: ignore[return-value]  # poll() set it
+
+    def send_signal(self, sig: int) -> None:
+        """Send ``sig`` to the agent if it has not exited."""
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def exit_text(code: int) -> str:
+    """An exit code in words: ``exit code 3``, ``killed by SIGKILL (exit code -9)``."""
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"killed by {name} (exit code {code})"
+    return f"exit code {code}"
 
 
 # ----------------------------------------------------------- scenario options
@@ -300,6 +609,30 @@ def client_endpoint(listen: str) -> str:
         host = "127.0.0.1" if host == "0.0.0.0" else "[::1]"
         return f"{proto}/{host}:{port}"
     return listen
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """``(host, port)`` of a ``tcp/HOST:PORT`` endpoint (IPv4 or a name; no options), else None."""
+    if not endpoint.startswith("tcp/") or "#" in endpoint or "?" in endpoint:
+        return None
+    host, sep, port = endpoint[4:].rpartition(":")
+    if not sep or not host or "[" in host or not port.isdigit() or not 0 < int(port) < 65536:
+        return None
+    return host, int(port)
+
+
+def tcp_endpoint_taken(endpoint: str) -> bool:
+    """Whether a ``tcp/HOST:PORT`` endpoint cannot be bound now (something listens there); False for others."""
+    address = _tcp_address(endpoint)
+    if address is None:
+        return False
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(address)
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -497,6 +830,9 @@ class LaunchOptions:
         The swarm's master key (secure profile): passed to the world; each
         agent started here gets its own key file, ``<run_dir>/keys/agent-<i>.key``
         (mode 0600, removed when the launcher ends). None: unsigned messages.
+    agent_start : str
+        ``fork`` (default): the agents are forked from an :class:`AgentStarter`
+        started first; ``exec``: each is a fresh interpreter (:func:`spawn`).
     """
 
     scenario_args: list[str]
@@ -517,6 +853,7 @@ class LaunchOptions:
     router_config: str | None = None
     agent_args: list[str] = field(default_factory=list)
     key_file: str | None = None
+    agent_start: str = "fork"
 
     def __post_init__(self) -> None:
         if isinstance(self.listen, str):
@@ -572,6 +909,8 @@ class LaunchOptions:
                 raise ConfigError(f"{self.agent_args[0]} is an agents' option, but --pieces {named} starts no agents")
         elif not self.ids:
             raise ConfigError("--ids: no agent to start")
+        if self.agent_start not in AGENT_STARTS:
+            raise ConfigError(f"--agent-start: expected one of {', '.join(AGENT_STARTS)}, got {self.agent_start!r}")
 
 
 
@@ -627,13 +966,21 @@ def launch(opts: LaunchOptions, out: Callable[[str], None] = print, err: Callabl
     ends what is left of its own children: agents, then the router, each by
     SIGINT, SIGTERM, SIGKILL.
 
+    With ``opts.agent_start`` ``fork`` the :class:`AgentStarter` is started
+    before anything else (its imports overlap the router's and the world's
+    start) and forks the agents once it is ready; if it does not get ready
+    (bounded by ``opts.ready_timeout``) the agents are started with
+    :func:`spawn` instead, with a warning. If it dies once it has started
+    agents, the launcher says so and ends the run (the agents, orphans by
+    then, are signalled only while :func:`pid_runs` finds them).
+
     Returns
     -------
     int
         0 if the world finished the run and wrote the run folder (without a
         world here: every agent started here exited 0); 1 if a process
-        failed to start, the world or the router failed, or (without a
-        world) an agent failed; 130 after a signal.
+        failed to start, the world, the router or the agent starter failed,
+        or (without a world) an agent failed; 130 after a signal.
 
     Raises
     ------
@@ -652,38 +999,71 @@ def launch(opts: LaunchOptions, out: Callable[[str], None] = print, err: Callabl
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     router = world = None
-    agents: dict[int, subprocess.Popen] = {}
+    starter: AgentStarter | None = None
+    agents: dict[int, ChildProcess] = {}
     foreign: dict[int, int] = {}
     reported: set[int] = set()
     session = None
     code = 1
     connect = opts.client_connect
     try:
+        listen = opts.listen or [DEFAULT_LISTEN]
+        taken = [ep for ep in listen if tcp_endpoint_taken(ep)] if "router" in opts.pieces else []
+        if taken:
+            err(f"launch: the router's endpoint {taken[0]} is in use (another router or swarm?); "
+                "choose another with --listen")  # fmt: skip
+            return 1
+        if opts.agent_start == "fork" and opts.ids:
+            try:
+                starter = AgentStarter(logs / "starter.log")
+            except OSError as exc:
+                err(f"launch: warning: cannot start the agent starter ({exc}); starting the agents with exec")
+        zargs = _zenoh_args(connect, opts)
+        world_cmd = python_module(
+            "world", "--swarm", opts.swarm, "--out", str(run_dir), f"--{opts.mode}",
+            *opts.scenario_args, *zargs, *opts.world_args, *(["--key-file", opts.key_file] if opts.key_file else []),
+        )  # fmt: skip
         if "router" in opts.pieces:
             router = spawn(router_command(opts), logs / "router.log")
+            # The world starts with the router when no other process can hold the router's endpoints (so the
+            # world, which retries its session, cannot reach a stranger's router): their start-ups overlap.
+            if "world" in opts.pieces and opts.router_config is None and all(_tcp_address(ep) for ep in listen):
+                world = spawn(world_cmd, logs / "world.log")
             if not _wait_router(router, logs / "router.log", opts.ready_timeout, stop):
-                err(f"launch: the router did not start on {' '.join(opts.listen or [DEFAULT_LISTEN])} "
-                    f"(see {logs / 'router.log'})")  # fmt: skip
+                err(f"launch: the router did not start on {' '.join(listen)} (see {logs / 'router.log'})")
                 return 1 if stop.signal is None else 130
-        zargs = _zenoh_args(connect, opts)
-        if "world" in opts.pieces:
-            world_cmd = python_module(
-                "world", "--swarm", opts.swarm, "--out", str(run_dir), f"--{opts.mode}",
-                *opts.scenario_args, *zargs, *opts.world_args, *(["--key-file", opts.key_file] if opts.key_file else []),
-            )  # fmt: skip
+        if "world" in opts.pieces and world is None:
             world = spawn(world_cmd, logs / "world.log")
         keyring = None if opts.key_file is None else auth.Keyring(auth.read_master(opts.key_file), opts.swarm)
+        if starter is not None and not starter.wait_ready(opts.ready_timeout, lambda: stop.signal is not None):
+            if stop.signal is not None:
+                return 130
+            err(f"launch: warning: the agent starter {starter.failure()} (see {logs / 'starter.log'}); "
+                "starting the agents with exec")
+            starter.close(timeout=1.0)
+            starter = None
         for i in opts.ids:
             key_args = []
             if keyring is not None:
                 key_args = ["--key-file", str(keyring.write_agent_file(run_dir / "keys" / f"agent-{i}.key", i))]
-            agents[i] = spawn(agent_command(opts.swarm, i, connect, opts.zenoh_config, opts.zenoh_set,
-                                            [*opts.agent_args, *key_args]), logs / f"agent-{i}.log")
-        _write_pids(run_dir, router, world, agents)
+            cmd = agent_command(opts.swarm, i, connect, opts.zenoh_config, opts.zenoh_set, [*opts.agent_args, *key_args])
+            if starter is not None:
+                try:
+                    agents[i] = starter.start(cmd[len(python_module("agent")):], logs / f"agent-{i}.log")
+                    continue
+                except StarterError as exc:
+                    if starter.gone or starter.poll() is not None:
+                        _write_pids(run_dir, router, world, agents, starter)
+                        err(f"launch: the agent starter died while starting agent {i}: {exc} "
+                            f"(see {logs / 'starter.log'}); ending the run")
+                        return 1
+                    err(f"launch: warning: the agent starter could not start agent {i}: {exc}; starting it with exec")
+            agents[i] = spawn(cmd, logs / f"agent-{i}.log")
+        _write_pids(run_dir, router, world, agents, starter)
         if world is None and not agents:
             joined = f", connecting to {', '.join(opts.router_connect)}" if opts.router_connect else ""
             out(f"router ready on {' '.join(opts.listen or [DEFAULT_LISTEN])}{joined}; no world or agents here")
-            code = _supervise(None, opts, None, router, {}, foreign, reported, stop, out, err)
+            code = _supervise(None, opts, None, router, {}, foreign, reported, stop, out, err, None)
             return code
         conf = bus.zenoh_config("client", connect=connect, config_file=opts.zenoh_config, overrides=opts.zenoh_set)
         try:
@@ -691,18 +1071,18 @@ def launch(opts: LaunchOptions, out: Callable[[str], None] = print, err: Callabl
         except bus.BusError as exc:
             err(f"launch: cannot reach the router at {' '.join(connect)}: {exc}")
             return 1
-        status = _wait_ready(session, opts, world, agents, stop, err, reported)
+        status = _wait_ready(session, opts, world, agents, stop, err, reported, starter)
         if status is None:
             code = 130 if stop.signal is not None else 1
             return code
         out(_ready_line(opts, status, world, connect))
-        code = _supervise(session, opts, world, router, agents, foreign, reported, stop, out, err)
+        code = _supervise(session, opts, world, router, agents, foreign, reported, stop, out, err, starter)
         return code
     finally:
         if session is not None:
             with contextlib.suppress(Exception):
                 session.close()
-        _shutdown(world, agents, foreign, router, err, graceful=code == 0)
+        _shutdown(world, agents, foreign, router, err, graceful=code == 0, starter=starter)
         if opts.key_file is not None:  # the run folder keeps no key once the agents are gone
             for i in agents:
                 (run_dir / "keys" / f"agent-{i}.key").unlink(missing_ok=True)
@@ -753,18 +1133,18 @@ def _wait_router(router: subprocess.Popen, log_path: Path, timeout: float, stop:
 
 
 def _write_pids(run_dir: Path, router: subprocess.Popen | None, world: subprocess.Popen | None,
-                agents: dict[int, subprocess.Popen]) -> None:
+                agents: dict[int, ChildProcess], starter: AgentStarter | None = None) -> None:
     from .records import write_json
 
     write_json(run_dir / "pids.json", {
         "launcher": os.getpid(), "router": router.pid if router else None, "world": world.pid if world else None,
-        "agents": {str(i): p.pid for i, p in agents.items()},
+        "agents": {str(i): p.pid for i, p in agents.items()}, "starter": starter.pid if starter else None,
     })  # fmt: skip
 
 
 def _wait_ready(session: Any, opts: LaunchOptions, world: subprocess.Popen | None,
-                agents: dict[int, subprocess.Popen], stop: _Stop, err: Callable[[str], None],
-                reported: set[int]) -> dict[str, Any] | None:
+                agents: dict[int, ChildProcess], stop: _Stop, err: Callable[[str], None],
+                reported: set[int], starter: AgentStarter | None = None) -> dict[str, Any] | None:
     """Wait for a status reply listing every agent started here and still running as alive.
 
     With the world here, a run already started (some agents elsewhere, or
@@ -783,6 +1163,9 @@ def _wait_ready(session: Any, opts: LaunchOptions, world: subprocess.Popen | Non
                 return finished
             err(f"launch: the world exited with code {world.returncode} before the swarm was ready "
                 f"(see {opts.run_dir / 'logs' / 'world.log'})")
+            return None
+        if starter is not None and starter.poll() is not None:
+            err(_starter_died(starter, "before the swarm was ready"))
             return None
         for i, p in agents.items():
             if i not in reported and p.poll() is not None:
@@ -824,8 +1207,8 @@ def _summary(run_dir: Path) -> str:
 
 
 def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen | None, router: subprocess.Popen | None,
-               agents: dict[int, subprocess.Popen], foreign: dict[int, int], reported: set[int], stop: _Stop,
-               out: Callable[[str], None], err: Callable[[str], None]) -> int:
+               agents: dict[int, ChildProcess], foreign: dict[int, int], reported: set[int], stop: _Stop,
+               out: Callable[[str], None], err: Callable[[str], None], starter: AgentStarter | None = None) -> int:
     next_status = time.monotonic()
     foreign_alive: dict[int, bool] = {}
     while True:
@@ -833,6 +1216,9 @@ def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen | None
             err(f"launch: {signal.Signals(stop.signal).name}: stopping the swarm" if world is not None
                 else f"launch: {signal.Signals(stop.signal).name}: stopping what this launcher started")  # fmt: skip
             return 130
+        if starter is not None and starter.poll() is not None:  # before the agents: their exits are unknown now
+            err(_starter_died(starter, "while its agents ran"))
+            return 1
         for i, p in agents.items():
             if i not in reported and p.poll() is not None:
                 reported.add(i)
@@ -873,8 +1259,15 @@ def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen | None
         time.sleep(0.1)
 
 
-def _shutdown(world: subprocess.Popen | None, agents: dict[int, subprocess.Popen], foreign: dict[int, int],
-              router: subprocess.Popen | None, err: Callable[[str], None], graceful: bool) -> None:
+def _starter_died(starter: AgentStarter, when: str) -> str:
+    rc = starter.poll()
+    return (f"launch: the agent starter (pid {starter.pid}) died {when}: {exit_text(rc if rc is not None else 0)}; "
+            f"ending the run (see {starter.log_path})")
+
+
+def _shutdown(world: subprocess.Popen | None, agents: dict[int, ChildProcess], foreign: dict[int, int],
+              router: subprocess.Popen | None, err: Callable[[str], None], graceful: bool,
+              starter: AgentStarter | None = None) -> None:
     if world is not None and world.poll() is None:
         # SIGINT: the world runs a final tick (the agents exit after it), writes the run folder and exits.
         stop_processes([world], timeouts=(60.0, 5.0, 2.0))
@@ -885,9 +1278,12 @@ def _shutdown(world: subprocess.Popen | None, agents: dict[int, subprocess.Popen
     left = stop_foreign({pid: ("agent", "--id", str(i)) for i, pid in foreign.items()})
     for pid in left:
         err(f"launch: agent process {pid} did not end")
+    if starter is not None:
+        starter.close()
     if router is not None:
         stop_processes([router])
-    still = [p.pid for p in [world, router, *agents.values()] if p is not None and p.poll() is None]
+    procs: list[ChildProcess | None] = [world, router, *agents.values(), starter.proc if starter is not None else None]
+    still = [p.pid for p in procs if p is not None and p.poll() is None]
     if still:
         err(f"launch: processes still running: {still}")
 

@@ -164,6 +164,16 @@ def _ids(value: object, name: str, limit: int = MAX_AGENTS) -> tuple[int, ...]:
 
 
 # ---------------------------------------------------------------- arrays
+def _trusted(cls: type[T], **fields: Any) -> T:
+    """An instance of a frozen message class from fields a decoder has validated already.
+
+    The class's ``__post_init__`` would validate (and copy) them a second time.
+    """
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)
+    return obj
+
+
 def _frozen(arr: np.ndarray) -> np.ndarray:
     arr.flags.writeable = False
     return arr
@@ -360,6 +370,11 @@ class InboxEntry:
         _delta(self.delta, "inbox.delta")
         _origin(self.delta, self.sender, "inbox.delta.origin")
 
+    @classmethod
+    def _make(cls, sender: int, delta: LedgerDelta) -> InboxEntry:
+        """The constructor without its checks: for the world, relaying deltas it decoded (and so validated)."""
+        return _trusted(cls, sender=sender, delta=delta)
+
 
 def _inbox(value: object) -> tuple[InboxEntry, ...]:
     if not isinstance(value, (list, tuple)):
@@ -440,16 +455,29 @@ def encode_inbox(inbox: Sequence[InboxEntry]) -> dict:
 
 def encode_state(msg: StateMsg) -> bytes:
     """The msgpack payload of a :class:`StateMsg`."""
+    return encode_state_fields(msg.swarm, msg.id, msg.tick, msg.t, msg.x, msg.v,
+                               [e.sender for e in msg.inbox], [e.delta for e in msg.inbox], msg.final)
+
+
+def encode_state_fields(swarm: str, agent_id: int, tick: int, t: float, x: np.ndarray, v: np.ndarray,
+                        senders: Sequence[int], deltas: Sequence[LedgerDelta], final: bool) -> bytes:
+    """:func:`encode_state` of the fields of a :class:`StateMsg`, without building (and so validating) one.
+
+    For a sender whose fields are its own, already valid: the world, once
+    per agent and tick. ``senders`` strictly increasing, ``deltas[k]``
+    sent by ``senders[k]``; x and v float arrays of shape [n].
+    """
+    n_samples = deltas[0].n_samples if deltas else 0
     return _envelope(
-        msg.swarm,
+        swarm,
         {
-            "id": msg.id,
-            "tick": msg.tick,
-            "t": msg.t,
-            "x": _array_to_wire(msg.x),
-            "v": _array_to_wire(msg.v),
-            "inbox": encode_inbox(msg.inbox),
-            "final": msg.final,
+            "id": int(agent_id),
+            "tick": int(tick),
+            "t": float(t),
+            "x": _array_to_wire(x),
+            "v": _array_to_wire(v),
+            "inbox": inbox_to_wire(senders, deltas, n_samples),
+            "final": bool(final),
         },
     )
 
@@ -521,7 +549,12 @@ def decode_state_flat(
             raise ProtocolError(f"state.{exc}") from None
         if len(inbox) and int(inbox.senders[-1]) > MAX_AGENT_ID:
             raise ProtocolError(f"state.inbox: sender {int(inbox.senders[-1])} is not an agent id in [0, {MAX_AGENT_ID}]")
-        msg = StateMsg(
+        if x.shape[0] == 0:
+            raise ProtocolError("state.x: expected at least one coordinate, got shape (0,)")
+        if v.shape != x.shape:
+            raise ProtocolError(f"state.v: expected shape {x.shape}, got {v.shape}")
+        msg = _trusted(
+            StateMsg,
             swarm=swarm,
             id=mid,
             tick=_int(_get(obj, "tick", what), "state.tick", 0, MAX_TICK),
@@ -654,12 +687,18 @@ def decode_control(
         if expected_tick is not None and tick != expected_tick:
             raise ProtocolError(f"control.tick: expected tick {expected_tick}, got {tick}")
         shape = (n,) if n is not None else (None,)
-        return ControlMsg(
+        u = _wire_float_array(_get(obj, "u", what), "control.u", shape, (MAX_DIM,))
+        if u.shape[0] == 0:
+            raise ProtocolError("control.u: expected at least one coordinate, got shape (0,)")
+        delta = _decode_delta(_get(obj, "delta", what), "control.delta", n_samples)
+        _origin(delta, mid, "control.delta.origin")
+        return _trusted(
+            ControlMsg,
             swarm=swarm,
             id=mid,
             tick=tick,
-            u=_wire_float_array(_get(obj, "u", what), "control.u", shape, (MAX_DIM,)),
-            delta=_decode_delta(_get(obj, "delta", what), "control.delta", n_samples),
+            u=u,
+            delta=delta,
             done=_bool(_get(obj, "done", what), "control.done"),
             pid=_int(_get(obj, "pid", what), "control.pid", 0, MAX_PID),
             rejected=_int(obj.get("rejected", 0), "control.rejected", 0, MAX_COUNT),

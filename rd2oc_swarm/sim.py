@@ -174,9 +174,23 @@ def team_belief(controllers: list[AgentController]) -> np.ndarray:
     -------
     ndarray, shape=[N]
     """
-    beta0 = controllers[0].ledger.beta0
-    consumed = np.sum([c.ledger.consumed(c.agent_id) for c in controllers], axis=0)
-    return np.clip(beta0 - consumed, 0.0, None)
+    return belief_from_rows(controllers[0].ledger.beta0, [c.ledger.consumed(c.agent_id) for c in controllers])
+
+
+def belief_from_rows(beta0: np.ndarray, consumed: list[np.ndarray]) -> np.ndarray:
+    """:func:`team_belief` from the agents' own rows: ``beta0`` less their sum, clipped at 0.
+
+    Parameters
+    ----------
+    beta0 : ndarray, shape=[N]
+    consumed : list of ndarray, shape=[N] each, not empty
+        Each agent's own row (mass it consumed per sample), in increasing agent id.
+
+    Returns
+    -------
+    ndarray, shape=[N]
+    """
+    return np.clip(beta0 - np.sum(consumed, axis=0), 0.0, None)
 
 
 def run(scenario: Scenario, progress: Callable[[int, int], None] | None = None) -> SimResult:

@@ -117,6 +117,7 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
             router_config=args.router_config,
             agent_args=_agent_args(args, pieces),
             key_file=None if args.key_file is None else str(Path(args.key_file).resolve()),
+            agent_start=args.agent_start,
         )
         opts.check()
         from .auth import read_master
@@ -248,7 +249,7 @@ def add_swarm_commands(subparsers: Any) -> None:
     """
     from .bus import DEFAULT_ENDPOINT, parse_override
     from .argtypes import niceness
-    from .launcher import AGENT_NICE, add_scenario_arguments, parse_ids, parse_pieces, seconds
+    from .launcher import AGENT_NICE, AGENT_STARTS, add_scenario_arguments, parse_ids, parse_pieces, seconds
 
     p = subparsers.add_parser("launch", help="run a distributed swarm (router, world, N agents as processes), or one host's share of it")
     add_scenario_arguments(p)
@@ -267,6 +268,9 @@ def add_swarm_commands(subparsers: Any) -> None:
     hosts.add_argument("--agent-nice", type=niceness, default=None, metavar="N",
                        help=f"nice value (0-19) added to the agents this launcher starts (default {AGENT_NICE} when it "
                             "also starts the world, so that the world, the clock, gets the CPU first; else 0)")
+    hosts.add_argument("--agent-start", choices=AGENT_STARTS, default="fork",
+                       help="how the agents start: fork (default) from one process that imported their code once "
+                            "(docs/swarm.md), or exec, a fresh interpreter each")
     hosts.add_argument("--world-timeout", type=seconds, default=None, metavar="S",
                        help="agents: seconds to wait for a world that went away (a network cut) before exiting (default 10)")
     p.add_argument("--listen", action="append", default=None, metavar="EP",

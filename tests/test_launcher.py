@@ -92,3 +92,25 @@ def test_scenario_options_round_trip(argv):
     again = p.parse_args(scenario_argv(args))
     a, b = scenario_from_args(args), scenario_from_args(again)
     assert a == b and a.source == b.source
+
+
+def test_a_router_endpoint_in_use_is_refused_before_anything_starts(tmp_path):
+    """Two launches on one port: the second names the endpoint and starts no router, world or agent."""
+    import socket
+
+    from rd2oc_swarm.launcher import LaunchOptions, free_tcp_endpoint, launch, tcp_endpoint_taken
+
+    ep = free_tcp_endpoint()
+    host, port = ep[4:].rsplit(":", 1)
+    assert not tcp_endpoint_taken(ep)
+    with socket.socket() as busy:
+        busy.bind((host, int(port)))
+        busy.listen()
+        assert tcp_endpoint_taken(ep)
+        assert not tcp_endpoint_taken("udp/127.0.0.1:1") and not tcp_endpoint_taken("tcp/[::1]:7447")
+        errors: list[str] = []
+        opts = LaunchOptions(scenario_args=["--steps", "3"], agents=2, swarm="taken", listen=[ep], run_dir=tmp_path / "run")
+        assert launch(opts, out=lambda s: None, err=errors.append) == 1
+    assert errors and f"the router's endpoint {ep} is in use" in errors[0]
+    pids = tmp_path / "run" / "pids.json"
+    assert not pids.exists()  # nothing was started

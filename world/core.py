@@ -21,11 +21,12 @@ controllers: each agent's own row of its ledger, what it consumed itself.
 The world sees no ledger, but every version of an agent's own row is in the
 delta it sends in the tick it consumed (no neighbour can hold that version
 yet, so :meth:`~rd2oc_swarm.coverage.ledger.Ledger.delta_for` includes it).
-So the world keeps, per agent, a *mirror*
-:class:`~rd2oc_swarm.coverage.ledger.Ledger` that merges the deltas the agent
-sends: its own row is the agent's, and ``team_belief`` of the mirrors is the
-simulator's. (Merging the agent's inbox too would make the whole mirror the
-agent's ledger, at the cost of every delta of a crowd merged once per
+So the world keeps, per agent, a *mirror* of that row, ``Body.consumed``:
+each delta's entries of the agent's own row are written into it (a row has
+one writer, its agent, and its values only grow, so the largest value seen
+per sample is the agent's; a ledger merging the same deltas ends with the
+same row), and ``team_belief`` of the mirrors is the simulator's. (Mirroring
+the agent's whole ledger would mean merging every delta of a crowd once per
 receiver each tick; the agent reports what it knows, ``known``, in its
 controls instead.) An agent that left keeps its mirror: what it consumed
 stays consumed.
@@ -49,11 +50,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rd2oc_swarm.control.rd2oc import alpha_for, update
-from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
+from rd2oc_swarm.coverage.ledger import LedgerDelta
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.protocol import InboxEntry
 from rd2oc_swarm.scenario import Scenario
-from rd2oc_swarm.sim import build_target, check_runnable, initial_states, neighbours, team_belief
+from rd2oc_swarm.sim import belief_from_rows, build_target, check_runnable, initial_states, neighbours
 
 #: Index of the runtime-placement stream in ``default_rng([seed, SPAWN_STREAM, id])``.
 SPAWN_STREAM = 1
@@ -70,8 +71,9 @@ class Body:
         Ground-truth position and velocity (frozen while the agent is away).
     alpha : float
     capacity : int
-    mirror : Ledger
-        The world's copy of the agent's ledger (see the module docstring).
+    consumed : ndarray, shape=[N]
+        The world's mirror of the agent's own ledger row: mass it consumed
+        from each sample, in the target's weight unit (see the module docstring).
     set_up : bool
         The agent asked for its setup (its process exists, or did).
     alive : bool
@@ -101,7 +103,7 @@ class Body:
     v: np.ndarray
     alpha: float
     capacity: int
-    mirror: Ledger
+    consumed: np.ndarray
     set_up: bool = False
     alive: bool = False
     joined_at: int | None = None
@@ -118,6 +120,18 @@ class Body:
     def active(self) -> bool:
         """Takes part in the next tick: set up, token alive, not killed."""
         return self.set_up and self.alive and not self.killed
+
+
+def mirror_own_row(body: Body, delta: LedgerDelta) -> None:
+    """Write the entries of ``body``'s own row that ``delta`` carries into ``body.consumed``.
+
+    The largest value per sample is kept: a late delta carrying older
+    values changes nothing.
+    """
+    own = delta.agents.get(body.id)
+    if own is not None and own.indices.shape[0]:
+        idx = own.indices
+        body.consumed[idx] = np.maximum(body.consumed[idx], own.values)
 
 
 @dataclass
@@ -217,7 +231,7 @@ class WorldCore:
     # ------------------------------------------------------------- bodies
     def _body(self, i: int, x: np.ndarray, v: np.ndarray, alpha: float, capacity: int) -> Body:
         return Body(i, np.array(x, dtype=np.float64), np.array(v, dtype=np.float64), float(alpha), int(capacity),
-                    Ledger(i, self.beta0))
+                    np.zeros_like(self.beta0))
 
     def late_alpha(self) -> tuple[float, int]:
         """``(alpha, capacity)`` of an agent that was not in the scenario's team."""
@@ -327,7 +341,7 @@ class WorldCore:
             if c is not None:
                 u[a] = c.u
                 if c.delta is not None:
-                    b.mirror.merge(c.delta, check=False)
+                    mirror_own_row(b, c.delta)
                     entries.append(c.delta.n_entries)
         coverage, changed = self._refresh_belief()
         moving = [a for a, b in enumerate(bodies) if b.id not in left]
@@ -336,13 +350,12 @@ class WorldCore:
             mv = np.array(moving, dtype=np.intp)
             heard = neighbours(m, x[mv], self.scenario.comm_range)
             mv_ids = [ids[a] for a in moving]
+            relayed = [c if c is not None and c.delta is not None and c.relay else None
+                       for c in (controls.get(i) for i in mv_ids)]
+            make = InboxEntry._make
             for r, i in enumerate(mv_ids):
-                inbox = [
-                    InboxEntry(mv_ids[s], controls[mv_ids[s]].delta)
-                    for s in np.flatnonzero(heard[r])
-                    if mv_ids[s] in controls and controls[mv_ids[s]].delta is not None and controls[mv_ids[s]].relay
-                ]
-                self.bodies[i].inbox = inbox
+                self.bodies[i].inbox = [make(mv_ids[s], relayed[s].delta) for s in np.flatnonzero(heard[r]).tolist()
+                                        if relayed[s] is not None]
             ii, jj = np.nonzero(np.triu(heard, k=1))
             heard_pairs = np.array([[mv_ids[p], mv_ids[q]] for p, q in zip(ii, jj)], dtype=np.int64).reshape(-1, 2)
             x_new, v_new = update(m, x[mv], v[mv], u[mv], self.dt)
@@ -375,21 +388,8 @@ class WorldCore:
             from rd2oc_swarm.coverage.metrics import coverage_progress
 
             self._coverage_progress = coverage_progress
-        members = [_MirrorView(i, self.bodies[i].mirror) for i in sorted(self.bodies)
-                   if self.bodies[i].joined_at is not None or self.bodies[i].active]
-        belief = team_belief(members) if members else self.beta0.copy()
+        rows = [b.consumed for _, b in sorted(self.bodies.items()) if b.joined_at is not None or b.active]
+        belief = belief_from_rows(self.beta0, rows) if rows else self.beta0.copy()
         changed = np.flatnonzero(belief != self.team_belief).astype(np.int64)
         self.team_belief = belief
         return float(self._coverage_progress(belief, self.beta0)), changed
-
-
-class _MirrorView:
-    """A mirror ledger seen as a controller by :func:`rd2oc_swarm.sim.team_belief`."""
-
-    def __init__(self, agent_id: int, ledger: Ledger) -> None:
-        self.agent_id = agent_id
-        self.ledger = ledger
-
-    @property
-    def belief(self) -> np.ndarray:
-        return self.ledger.belief()

@@ -467,7 +467,7 @@ class World:
             "coverage": float(1.0 - self.core.team_belief.sum() / self.core.beta0.sum()),
             # per agent: mass it consumed (the world's mirror of its own row), mass it knows consumed (its report)
             "ledgers": [
-                {"id": b.id, "own": float(b.mirror.consumed(b.id).sum()), "known": b.known}
+                {"id": b.id, "own": float(b.consumed.sum()), "known": b.known}
                 for b in self.core.bodies.values() if b.set_up
             ],
         })  # fmt: skip
@@ -583,8 +583,8 @@ class World:
         return pub
 
     def _state_payload(self, body: Body, tick: int, inbox: list, final: bool) -> bytes:
-        payload = protocol.encode_state(protocol.StateMsg(swarm=self.swarm, id=body.id, tick=tick, t=tick * self.core.dt,
-                                                          x=body.x, v=body.v, inbox=tuple(inbox), final=final))
+        payload = protocol.encode_state_fields(self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v,
+                                               [e.sender for e in inbox], [e.delta for e in inbox], final)
         return self._sign(payload, "state", body.id)
 
     def _publish_state(self, body: Body, tick: int, inbox: list, final: bool) -> None:
@@ -613,10 +613,17 @@ class World:
         self.left = set()
         self.leaving = {}
         self._late_deltas = {}
-        # every payload first, then the puts: the agents' states go out close together
-        payloads = [self._state_payload(self.core.bodies[i], self.core.tick, inboxes[i], final) for i in ids]
-        for i, payload in zip(ids, payloads):
-            self._publisher(i).put(payload)
+        tick = self.core.tick
+        if self.mode == "lockstep":
+            # each state goes out as soon as it is made: the first agents work while the world makes the others
+            for i in ids:
+                self._publisher(i).put(self._state_payload(self.core.bodies[i], tick, inboxes[i], final))
+        else:
+            # realtime: every payload first, then the puts, so that every agent gets the same share of the tick
+            # (agents woken early would take the CPU from the world still making the others' states)
+            payloads = [self._state_payload(self.core.bodies[i], tick, inboxes[i], final) for i in ids]
+            for i, payload in zip(ids, payloads):
+                self._publisher(i).put(payload)
         return ids, inboxes
 
     def _record(self, result: TickResult) -> None:

@@ -32,9 +32,7 @@ def test_core_with_agent_cores_reproduces_simulate(name):
     np.testing.assert_allclose(core.team_belief, ref.final_weights, rtol=0, atol=1e-12)
     assert all(not r.missed for r in results)
     for i, a in agents.items():  # the world's mirror holds each agent's own row exactly
-        np.testing.assert_array_equal(core.bodies[i].mirror.consumed(i), a.controller.ledger.consumed(i))
-        np.testing.assert_array_equal(core.bodies[i].mirror.stamps(i), a.controller.ledger.stamps(i))
-        assert core.bodies[i].mirror.versions().get(i, 0) == a.controller.ledger.versions()[i]
+        np.testing.assert_array_equal(core.bodies[i].consumed, a.controller.ledger.consumed(i))
 
 
 def test_a_missing_control_is_zero_acceleration_and_a_miss():
@@ -146,3 +144,33 @@ def test_a_relayed_delta_flattened_once_encodes_as_a_fresh_one(name):
                                                           e.delta.held)) for e in entries]
                 assert encoded(i, b, entries, final) == encoded(i, b, fresh, final)
                 assert encoded(i, b, entries, final) == encoded(i, b, fresh, final)  # from the cache
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_the_mirror_of_an_own_row_is_the_agents_row_whatever_order_the_deltas_arrive_in(data):
+    """Body.consumed ends as the agent's own row, as a Ledger merging the same deltas would,
+    with the deltas in any order (late ones) and some relayed rows of others mixed in."""
+    from rd2oc_swarm.coverage.ledger import Ledger
+    from world.core import Body, mirror_own_row
+
+    n = 12
+    beta0 = np.full(n, 1.0)
+    me, other = Ledger(0, beta0), Ledger(1, beta0)
+    deltas = []
+    for _ in range(data.draw(st.integers(1, 8), label="steps")):
+        before = me.versions()
+        for led in (me, other):
+            idx = sorted(data.draw(st.sets(st.integers(0, n - 1), min_size=1, max_size=4)))
+            led.record(np.array(idx), np.full(len(idx), 0.01))
+        me.merge(other.delta(), check=False)  # the agent hears its neighbour: its deltas relay that row too
+        deltas.append(me.delta(before))  # what changed in this step, both rows
+        assert set(deltas[-1].agents) == {0, 1}
+    order = data.draw(st.permutations(range(len(deltas))), label="order")
+    body = Body(0, np.zeros(3), np.zeros(3), 0.1, 5, np.zeros(n))
+    reference = Ledger(7, beta0)
+    for k in order:
+        mirror_own_row(body, deltas[k])
+        reference.merge(deltas[k])
+    np.testing.assert_array_equal(body.consumed, me.consumed(0))
+    np.testing.assert_array_equal(body.consumed, reference.consumed(0))
