@@ -176,10 +176,11 @@ class AgentCore:
             c.consume(newest.x)
         u = np.zeros(self.n) if newest.final else c.plan(newest.x, newest.v).u
         delta = c.outgoing()
-        msg = protocol.ControlMsg(
-            swarm=self.swarm, id=self.agent_id, tick=newest.tick, u=u, delta=delta,
+        # its own values, valid by construction (the world validates what arrives)
+        msg = protocol.trusted(
+            protocol.ControlMsg, swarm=self.swarm, id=self.agent_id, tick=newest.tick, u=u, delta=delta,
             done=bool(newest.final or c.done), pid=self.pid, rejected=self.rejected,
-            known=max(self._mass0 - float(c.belief.sum()), 0.0),
+            known=max(self._mass0 - float(c.ledger.belief_view.sum()), 0.0),
         )  # fmt: skip
         return msg, newest.final
 

@@ -164,10 +164,13 @@ def _ids(value: object, name: str, limit: int = MAX_AGENTS) -> tuple[int, ...]:
 
 
 # ---------------------------------------------------------------- arrays
-def _trusted(cls: type[T], **fields: Any) -> T:
-    """An instance of a frozen message class from fields a decoder has validated already.
+def trusted(cls: type[T], **fields: Any) -> T:
+    """An instance of a frozen message class from fields known to be valid, without checking them.
 
-    The class's ``__post_init__`` would validate (and copy) them a second time.
+    For a decoder that has just validated the fields, and for a sender
+    building a message from its own values (an agent's control): the
+    class's ``__post_init__`` would validate (and copy) them again. What
+    arrives from the network is never built this way.
     """
     obj = object.__new__(cls)
     obj.__dict__.update(fields)
@@ -370,11 +373,6 @@ class InboxEntry:
         _delta(self.delta, "inbox.delta")
         _origin(self.delta, self.sender, "inbox.delta.origin")
 
-    @classmethod
-    def _make(cls, sender: int, delta: LedgerDelta) -> InboxEntry:
-        """The constructor without its checks: for the world, relaying deltas it decoded (and so validated)."""
-        return _trusted(cls, sender=sender, delta=delta)
-
 
 def _inbox(value: object) -> tuple[InboxEntry, ...]:
     if not isinstance(value, (list, tuple)):
@@ -553,7 +551,7 @@ def decode_state_flat(
             raise ProtocolError("state.x: expected at least one coordinate, got shape (0,)")
         if v.shape != x.shape:
             raise ProtocolError(f"state.v: expected shape {x.shape}, got {v.shape}")
-        msg = _trusted(
+        msg = trusted(
             StateMsg,
             swarm=swarm,
             id=mid,
@@ -692,7 +690,7 @@ def decode_control(
             raise ProtocolError("control.u: expected at least one coordinate, got shape (0,)")
         delta = _decode_delta(_get(obj, "delta", what), "control.delta", n_samples)
         _origin(delta, mid, "control.delta.origin")
-        return _trusted(
+        return trusted(
             ControlMsg,
             swarm=swarm,
             id=mid,

@@ -52,7 +52,6 @@ import numpy as np
 from rd2oc_swarm.control.rd2oc import alpha_for, update
 from rd2oc_swarm.coverage.ledger import LedgerDelta
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.protocol import InboxEntry
 from rd2oc_swarm.scenario import Scenario
 from rd2oc_swarm.sim import belief_from_rows, build_target, check_runnable, initial_states, neighbours
 
@@ -86,8 +85,8 @@ class Body:
         Ticks it took part in without a control in time.
     killed : bool
         Removed by a kill request; never taken back.
-    inbox : list of InboxEntry
-        Deltas to deliver with its next state.
+    inbox : list of (int, LedgerDelta)
+        Deltas to deliver with its next state: ``(sender, delta)`` in increasing sender id.
     late_u : ndarray or None, shape=[n]
         Realtime: a control that arrived after its tick, applied at the next.
     done : bool
@@ -110,7 +109,7 @@ class Body:
     pid: int = 0
     misses: int = 0
     killed: bool = False
-    inbox: list[InboxEntry] = field(default_factory=list)
+    inbox: list[tuple[int, LedgerDelta]] = field(default_factory=list)
     late_u: np.ndarray | None = None
     done: bool = False
     known: float | None = None
@@ -287,7 +286,7 @@ class WorldCore:
         return sorted(i for i, b in self.bodies.items() if b.active)
 
     # ------------------------------------------------------------- ticks
-    def take_inbox(self, agent_id: int) -> list[InboxEntry]:
+    def take_inbox(self, agent_id: int) -> list[tuple[int, LedgerDelta]]:
         """The deltas to send with agent ``agent_id``'s next state (emptied)."""
         body = self.bodies[agent_id]
         inbox, body.inbox = body.inbox, []
@@ -296,7 +295,7 @@ class WorldCore:
     def step(
         self,
         ids: list[int],
-        inboxes: dict[int, list[InboxEntry]],
+        inboxes: dict[int, list[tuple[int, LedgerDelta]]],
         controls: dict[int, Control],
         left: set[int] = frozenset(),
         final: bool = False,
@@ -352,9 +351,8 @@ class WorldCore:
             mv_ids = [ids[a] for a in moving]
             relayed = [c if c is not None and c.delta is not None and c.relay else None
                        for c in (controls.get(i) for i in mv_ids)]
-            make = InboxEntry._make
             for r, i in enumerate(mv_ids):
-                self.bodies[i].inbox = [make(mv_ids[s], relayed[s].delta) for s in np.flatnonzero(heard[r]).tolist()
+                self.bodies[i].inbox = [(mv_ids[s], relayed[s].delta) for s in np.flatnonzero(heard[r]).tolist()
                                         if relayed[s] is not None]
             ii, jj = np.nonzero(np.triu(heard, k=1))
             heard_pairs = np.array([[mv_ids[p], mv_ids[q]] for p, q in zip(ii, jj)], dtype=np.int64).reshape(-1, 2)

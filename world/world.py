@@ -15,7 +15,11 @@ One zenoh client session. The world
   collects the controls on ``.../control``, integrates, routes each delta to
   the agents within range, and appends the tick to the run journal;
 - serves ``rd2oc/<S>/admin/{status,add,kill,stop}``;
-- holds the token ``rd2oc/<S>/world/alive`` (agents watch it).
+- holds the token ``rd2oc/<S>/world/alive`` (agents watch it);
+- at the end writes ``metrics.json``, ``trajectory.npz`` and
+  ``trajectories.png`` from the journal, through a child forked before its
+  session that has imported what that needs during the ticks, at nice 19
+  (:mod:`world.finalizer`).
 
 Modes
 -----
@@ -82,6 +86,7 @@ from rd2oc_swarm.runlog import JournalWriter, finalize
 from rd2oc_swarm.scenario import Scenario
 
 from .core import Body, Control, TickResult, WorldCore
+from .finalizer import Finalizer
 from .recorder import end_record, header_record, tick_record
 
 #: Most events (messages, tokens, queries) queued for the main loop; beyond it they are dropped and counted.
@@ -137,6 +142,10 @@ class World:
         Start agent processes for ``add`` requests.
     keyring : auth.Keyring or None
         The swarm's keys: sign and require signed messages (None: unsigned, the default).
+    use_finalizer : bool
+        Fork a :class:`~world.finalizer.Finalizer` to write the final files
+        (``rd2oc-world`` does; False, the default, writes them in process: a
+        process that may hold zenoh sessions of its own must not fork).
     """
 
     def __init__(
@@ -155,6 +164,7 @@ class World:
         figure: bool = True,
         spawn_agents: bool = True,
         keyring: auth.Keyring | None = None,
+        use_finalizer: bool = False,
     ) -> None:
         if mode not in protocol.MODES:
             raise ConfigError(f"mode: expected one of {list(protocol.MODES)}, got {mode!r}")
@@ -172,6 +182,8 @@ class World:
         self.idle_timeout = idle_timeout
         self.figure = figure
         self.spawn_agents = spawn_agents
+        self.use_finalizer = use_finalizer
+        self._finalizer: Finalizer | None = None
         if keyring is not None and keyring.swarm != self.swarm:
             raise ConfigError(f"keyring: made for swarm {keyring.swarm!r}, not {self.swarm!r}")
         self.keyring = keyring
@@ -253,6 +265,19 @@ class World:
 
         header = header_record(self.core, self.swarm, self.mode)
         self.journal = JournalWriter(self.run_dir, header)
+        if self.use_finalizer:
+            try:  # forked now, before the session: see world.finalizer
+                self._finalizer = Finalizer(self.run_dir, self.figure)
+            except OSError as exc:
+                self.log(f"no finalizer process ({exc}): the final files are written here")
+        try:
+            return self._run(zenoh)
+        finally:
+            if self._finalizer is not None:
+                self._finalizer.close()
+                self._finalizer = None
+
+    def _run(self, zenoh: Any) -> int:
         code, reason, complete = 1, "error", False
         try:
             with bus.open_session(self.conf, wait_s=10.0) as session:
@@ -284,7 +309,18 @@ class World:
         finally:
             self.journal.close()
         try:
-            metrics = finalize(self.run_dir, self._extra_metrics(), figure=self.figure)
+            metrics, error = None, None
+            if self._finalizer is not None:
+                t0 = time.monotonic()
+                metrics, error = self._finalizer.finish(self._extra_metrics())
+                if metrics is not None:
+                    self.log(f"final files written by the finalizer (pid {self._finalizer.pid}) "
+                             f"in {time.monotonic() - t0:.2f} s")
+                self._finalizer = None
+                if error is not None:
+                    raise Rd2ocError(error)
+            if metrics is None:
+                metrics = finalize(self.run_dir, self._extra_metrics(), figure=self.figure)
             self.log(f"run folder written: {self.run_dir} (coverage {metrics['coverage_progress']:.4f}, "
                      f"ticks {metrics['ticks']}, misses {metrics['misses']}, rejected {metrics['rejected_messages']})")
         except Rd2ocError as exc:
@@ -584,7 +620,7 @@ class World:
 
     def _state_payload(self, body: Body, tick: int, inbox: list, final: bool) -> bytes:
         payload = protocol.encode_state_fields(self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v,
-                                               [e.sender for e in inbox], [e.delta for e in inbox], final)
+                                               [s for s, _ in inbox], [d for _, d in inbox], final)
         return self._sign(payload, "state", body.id)
 
     def _publish_state(self, body: Body, tick: int, inbox: list, final: bool) -> None:
@@ -742,7 +778,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             scenario, args.swarm, run_dir, conf, mode=args.mode, agent_connect=connect,
             zenoh_config=args.zenoh_config, zenoh_set=user_set, tick_timeout=args.tick_timeout,
             start_timeout=args.start_timeout, idle_timeout=args.idle_timeout, figure=not args.no_plot,
-            spawn_agents=not args.no_spawn, keyring=keyring,
+            spawn_agents=not args.no_spawn, keyring=keyring, use_finalizer=True,
         )  # fmt: skip
     except (Rd2ocError, ValueError) as exc:
         print(f"rd2oc-world: error: {exc}", file=sys.stderr)

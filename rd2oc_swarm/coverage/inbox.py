@@ -72,12 +72,40 @@ def flat_parts(delta: LedgerDelta) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return cached
 
 
-def _array(arr: np.ndarray, dtype: str) -> dict:
-    return {"dtype": dtype, "shape": list(arr.shape), "data": np.ascontiguousarray(arr, dtype=dtype).tobytes()}
+def _wire_bytes(delta: LedgerDelta) -> tuple:
+    """:func:`flat_parts` as the bytes an inbox is joined from, row by row; kept on the delta.
+
+    ``(h, p, held_max, held_i4_rows, held_i8_rows, parts_rows, idx, val, stamp)``:
+    numbers of held pairs and parts, the largest held id or version (-1 if
+    none), each row of ``held`` as int32 bytes (None if one does not fit)
+    and as int64 bytes, each row of ``parts`` as int64 bytes, and the
+    entries as int32, float64 and int64 bytes.
+    """
+    cached = delta.__dict__.get("_wire_bytes")
+    if cached is not None:
+        return cached
+    held, parts, idx, val, stamp = flat_parts(delta)
+    held_max = int(held.max()) if held.size else -1
+    i4 = None if held_max > _I4_MAX else tuple(row.astype("<i4").tobytes() for row in held)
+    cached = (held.shape[1], parts.shape[1], held_max, i4, tuple(row.astype("<i8").tobytes() for row in held),
+              tuple(row.astype("<i8").tobytes() for row in parts), idx.astype("<i4").tobytes(),
+              val.astype("<f8").tobytes(), stamp.astype("<i8").tobytes())
+    object.__setattr__(delta, "_wire_bytes", cached)  # frozen dataclass: a cache, not state
+    return cached
+
+
+def _joined(dtype: str, rows: int, length: int, pieces: list[tuple[bytes, ...]]) -> dict:
+    """A wire array of shape [rows, length] (or [length] when ``rows`` is 0) from each piece's row bytes."""
+    if rows == 0:
+        return {"dtype": dtype, "shape": [length], "data": b"".join(pieces)}
+    return {"dtype": dtype, "shape": [rows, length], "data": b"".join([p[r] for r in range(rows) for p in pieces])}
 
 
 def inbox_to_wire(senders: Sequence[int], deltas: Sequence[LedgerDelta], n_samples: int) -> dict:
     """The deltas of one inbox as one flat map of msgpack-able types (see the module docstring).
+
+    Each delta is turned into bytes once (kept on it: a delta relayed to
+    many receivers is encoded once), and each inbox is those bytes joined.
 
     Parameters
     ----------
@@ -89,24 +117,21 @@ def inbox_to_wire(senders: Sequence[int], deltas: Sequence[LedgerDelta], n_sampl
     """
     if len(senders) != len(deltas):
         raise ValueError(f"senders and deltas: {len(senders)} senders but {len(deltas)} deltas")
-    pieces = [flat_parts(d) for d in deltas]
-    table = np.array([list(senders), [p[0].shape[1] for p in pieces], [p[1].shape[1] for p in pieces]],
-                     dtype=np.int64).reshape(3, -1)
-    if pieces:
-        held = np.concatenate([p[0] for p in pieces], axis=1)
-        parts = np.concatenate([p[1] for p in pieces], axis=1)
-        idx, val, stamp = (np.concatenate([p[k] for p in pieces]) for k in (2, 3, 4))
-    else:
-        held, parts = np.zeros((2, 0), np.int64), np.zeros((5, 0), np.int64)
-        idx, val, stamp = np.zeros(0, "<i4"), np.zeros(0, "<f8"), np.zeros(0, "<i8")
+    pieces = [_wire_bytes(d) for d in deltas]
+    m = len(pieces)
+    table = np.array([list(senders), [p[0] for p in pieces], [p[1] for p in pieces]], dtype="<i8").reshape(3, m)
+    n_held, n_parts = int(table[1].sum()), int(table[2].sum())
+    n_entries = sum(len(p[7]) for p in pieces) // 8
+    small = all(p[3] is not None for p in pieces)
     return {
         "n": int(n_samples),
-        "senders": _array(table, "<i8"),
-        "held": _array(held, "<i4" if held.size == 0 or int(held.max()) <= _I4_MAX else "<i8"),
-        "parts": _array(parts, "<i8"),
-        "idx": _array(idx, "<i4"),
-        "val": _array(val, "<f8"),
-        "stamp": _array(stamp, "<i8"),
+        "senders": {"dtype": "<i8", "shape": [3, m], "data": table.tobytes()},
+        "held": _joined("<i4", 2, n_held, [p[3] for p in pieces]) if small
+        else _joined("<i8", 2, n_held, [p[4] for p in pieces]),
+        "parts": _joined("<i8", 5, n_parts, [p[5] for p in pieces]),
+        "idx": _joined("<i4", 0, n_entries, [p[6] for p in pieces]),
+        "val": _joined("<f8", 0, n_entries, [p[7] for p in pieces]),
+        "stamp": _joined("<i8", 0, n_entries, [p[8] for p in pieces]),
     }
 
 

@@ -314,7 +314,7 @@ class LedgerDelta:
             idx = _array_from_wire(item["idx"], f"{where}.idx", _WIRE_DTYPES["idx"], n)
             val = _array_from_wire(item["val"], f"{where}.val", _WIRE_DTYPES["val"], n)
             st = _array_from_wire(item["stamp"], f"{where}.stamp", _WIRE_DTYPES["stamp"], n)
-            a = AgentDelta(
+            a = AgentDelta._make(
                 version,
                 since,
                 complete,
@@ -322,7 +322,9 @@ class LedgerDelta:
                 _frozen(val.astype(np.float64)),
                 _frozen(st.astype(np.int64)),
             )
-            _validate_agent_delta(q, a, n, where)
+            if complete > version:
+                raise ProtocolError(f"{where}.complete: {complete} exceeds version {version}")
+            _check_entries(a, n, where)  # ids, versions and array types are checked above
             agents[q] = a
         return cls(n, agents, origin, held)
 
@@ -385,10 +387,15 @@ def _validate_agent_delta(q: int, a: AgentDelta, n_samples: int, where: str) -> 
         raise ProtocolError(f"{where}: agent id must be an integer in [0, {MAX_ID}], got {q!r}")
     if a.complete > a.version:
         raise ProtocolError(f"{where}.complete: {a.complete} exceeds version {a.version}")
-    idx, val, st = a.indices, a.values, a.stamps
-    for name, arr, kind in (("indices", idx, "i"), ("values", val, "f"), ("stamps", st, "i")):
+    for name, arr, kind in (("indices", a.indices, "i"), ("values", a.values, "f"), ("stamps", a.stamps, "i")):
         if not isinstance(arr, np.ndarray) or arr.ndim != 1 or arr.dtype.kind != kind:
             raise ProtocolError(f"{where}.{name}: expected a 1-D array of kind {kind!r}")
+    _check_entries(a, n_samples, where)
+
+
+def _check_entries(a: AgentDelta, n_samples: int, where: str) -> None:
+    """Check the entries of an agent delta whose fields have the right types (1-D arrays, ints)."""
+    idx, val, st = a.indices, a.values, a.stamps
     if not idx.shape == val.shape == st.shape:
         raise ProtocolError(f"{where}: indices, values and stamps differ in length ({idx.shape[0]}, {val.shape[0]}, {st.shape[0]})")
     k = idx.shape[0]
@@ -998,13 +1005,13 @@ class Ledger:
         news = _news(table, self._ids_arr, self._ver_arr)
         if not news:
             return 0
-        ptr = [0, *itertools.accumulate(table[4].tolist())]
-        version, since, complete = table[1], table[2], table[3]
+        rows = table[1:].T.tolist()  # (version, since, complete, entries) per column, as Python ints
+        ptr = [0, *itertools.accumulate([r[3] for r in rows])]
 
         def part(i: int) -> AgentDelta:
             lo, hi = ptr[i], ptr[i + 1]
-            return AgentDelta._make(int(version[i]), int(since[i]), int(complete[i]), indices[lo:hi], values[lo:hi],
-                                    stamps[lo:hi])
+            version, since, complete, _ = rows[i]
+            return AgentDelta._make(version, since, complete, indices[lo:hi], values[lo:hi], stamps[lo:hi])
 
         return self._merge_news(news, table, part)
 

@@ -184,3 +184,44 @@ def test_held_travels_as_int32_unless_a_version_needs_int64():
         assert wire["held"]["dtype"] == dtype
         ((_, got),) = inbox_from_wire(wire, N, 64)
         assert got.to_wire() == d.to_wire()
+
+
+def _concatenated(senders: list[int], deltas: list[LedgerDelta], n_samples: int) -> dict:
+    """The inbox as the arrays of every delta concatenated: the layout the module docstring defines."""
+    from rd2oc_swarm.coverage.inbox import flat_parts
+
+    pieces = [flat_parts(d) for d in deltas]
+    table = np.array([senders, [p[0].shape[1] for p in pieces], [p[1].shape[1] for p in pieces]],
+                     dtype=np.int64).reshape(3, -1)
+    if pieces:
+        held = np.concatenate([p[0] for p in pieces], axis=1)
+        parts = np.concatenate([p[1] for p in pieces], axis=1)
+        idx, val, stamp = (np.concatenate([p[k] for p in pieces]) for k in (2, 3, 4))
+    else:
+        held, parts = np.zeros((2, 0), np.int64), np.zeros((5, 0), np.int64)
+        idx, val, stamp = np.zeros(0), np.zeros(0), np.zeros(0)
+
+    def arr(a: np.ndarray, dtype: str) -> dict:
+        return {"dtype": dtype, "shape": list(a.shape), "data": np.ascontiguousarray(a, dtype=dtype).tobytes()}
+
+    return {"n": n_samples, "senders": arr(table, "<i8"),
+            "held": arr(held, "<i4" if held.size == 0 or int(held.max()) <= 2**31 - 1 else "<i8"),
+            "parts": arr(parts, "<i8"), "idx": arr(idx, "<i4"), "val": arr(val, "<f8"), "stamp": arr(stamp, "<i8")}
+
+
+@SETTINGS
+@given(h=heard(), big=st.booleans(), reuse=st.booleans())
+def test_the_joined_bytes_are_the_concatenated_arrays(h, big, reuse):
+    """inbox_to_wire joins per-delta bytes; the result is byte for byte the arrays concatenated,
+    for int32 and int64 held, and for deltas already encoded into another inbox (their cache)."""
+    from rd2oc_swarm.coverage.ledger import AgentDelta
+
+    senders, deltas = h
+    if big and senders:  # one sender's version needs int64: the whole inbox's held goes as int64
+        q = senders[-1]
+        deltas[-1] = LedgerDelta(N, dict(deltas[-1].agents), origin=q, held={**deltas[-1].held, q: 2**40})
+        deltas[-1] = LedgerDelta(N, {**deltas[-1].agents, q: AgentDelta(2**40, 0, 0, np.array([1]), np.array([1e-3]),
+                                                                        np.array([2**40]))}, origin=q, held=deltas[-1].held)
+    if reuse and deltas:
+        inbox_to_wire(senders[:1], deltas[:1], N)
+    assert inbox_to_wire(senders, deltas, N) == _concatenated(senders, deltas, N)

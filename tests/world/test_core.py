@@ -63,7 +63,7 @@ def test_an_agent_that_left_is_neither_moved_nor_routed():
     assert r.left == [2] and r.missed == []
     np.testing.assert_array_equal(core.bodies[2].x, before)
     assert core.bodies[0].x[0] > r.x[0][0]  # the others coast on
-    assert all(e.sender != 2 for i in (0, 1) for e in core.bodies[i].inbox)
+    assert all(s != 2 for i in (0, 1) for s, _ in core.bodies[i].inbox)
     assert 2 not in r.heard
 
 
@@ -80,12 +80,12 @@ def test_deltas_reach_exactly_the_agents_within_range(seed, comm_range):
     ids = core.active_ids()
     r = core.step(ids, {}, _empty_controls(core, ids))
     for i in ids:
-        heard = {e.sender for e in core.bodies[i].inbox}
+        heard = {s for s, _ in core.bodies[i].inbox}
         expect = {j for j in ids if j != i and float(core.manifold.dist(r.x[i], r.x[j])) <= comm_range}
         assert heard == expect
-        assert [e.sender for e in core.bodies[i].inbox] == sorted(heard)
+        assert [s for s, _ in core.bodies[i].inbox] == sorted(heard)
     pairs = {tuple(p) for p in r.heard.tolist()}
-    assert pairs == {(i, j) for i in ids for j in ids if i < j and j in {e.sender for e in core.bodies[i].inbox}}
+    assert pairs == {(i, j) for i in ids for j in ids if i < j and j in {s for s, _ in core.bodies[i].inbox}}
 
 
 def test_late_agents_start_on_the_manifold_deterministically():

@@ -1,0 +1,74 @@
+"""The world's finalizer child: the same files as finalizing in process, and it never outlives its world."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import pytest
+
+from rd2oc_swarm.records import METRICS, TRAJECTORY
+from rd2oc_swarm.runlog import finalize
+from world.finalizer import Finalizer
+
+from .helpers import drive, small
+
+EXTRA = {"rejected_messages": 3, "late_controls": 0, "overruns": 0, "world_pid": 1, "world_cpu_seconds": 0.5}
+
+
+def _journal(tmp_path, name):
+    run_dir = tmp_path / name
+    run_dir.mkdir()
+    drive(small("sphere", agents=3, samples=60, steps=8, seed=2), journal_dir=run_dir)
+    return run_dir
+
+
+def _child_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+@pytest.mark.timeout(60)
+def test_the_finalizer_writes_what_finalize_in_process_writes(tmp_path):
+    here, there = _journal(tmp_path, "here"), _journal(tmp_path, "there")
+    want = finalize(here, dict(EXTRA), figure=False)
+    fin = Finalizer(there, figure=False)
+    os.kill(fin.pid, signal.SIGINT)  # the launcher signals the world's group: the child ignores it
+    got, error = fin.finish(dict(EXTRA))
+    assert error is None
+    assert got == json.loads(json.dumps(want, default=str))
+    assert json.loads((there / METRICS).read_text()) == json.loads((here / METRICS).read_text())
+    assert (there / TRAJECTORY).read_bytes() == (here / TRAJECTORY).read_bytes()
+    assert _child_gone(fin.pid)  # reaped
+
+
+@pytest.mark.timeout(60)
+def test_a_finalizer_let_go_writes_nothing_and_exits(tmp_path):
+    run_dir = _journal(tmp_path, "run")
+    fin = Finalizer(run_dir, figure=False)
+    fin.close()
+    assert _child_gone(fin.pid)
+    assert not (run_dir / METRICS).exists()
+
+
+@pytest.mark.timeout(60)
+def test_a_finalizer_that_died_leaves_the_files_to_the_world(tmp_path):
+    run_dir = _journal(tmp_path, "run")
+    fin = Finalizer(run_dir, figure=False)
+    os.kill(fin.pid, signal.SIGKILL)
+    assert fin.finish(dict(EXTRA)) == (None, None)
+    assert _child_gone(fin.pid)
+    assert not (run_dir / METRICS).exists()
+
+
+@pytest.mark.timeout(60)
+def test_a_finalize_error_comes_back_as_its_message(tmp_path):
+    run_dir = _journal(tmp_path, "run")
+    (run_dir / "ticks.msgpack").write_bytes(b"")  # no journal to finalize from
+    metrics, error = Finalizer(run_dir, figure=False).finish(dict(EXTRA))
+    assert metrics is None
+    assert error

@@ -1,0 +1,157 @@
+"""The world's finalizer: a child that writes the run folder's final files once the journal is closed.
+
+Writing ``metrics.json``, ``trajectory.npz`` and ``trajectories.png``
+(:func:`rd2oc_swarm.runlog.finalize`) needs POT, matplotlib and the metrics
+code, about 1.4 s of imports here. The world forks a :class:`Finalizer`
+before it opens its zenoh session (a fork of a process that holds a session
+hangs, ``shared/notes/zenoh.md``); the child lowers its priority to nice 19,
+imports all that while the ticks run (on CPU the world and the agents leave
+idle), and waits. When the run is over the world closes the journal and
+sends the child its extra metrics; the child writes the files and answers
+with the metrics, or with the error. If the child is gone or fails, the world
+writes the files itself (:meth:`Finalizer.finish` returns None).
+
+The child ignores SIGINT and SIGTERM (the launcher signals the world's whole
+process group; the world decides when the run ends) and exits when the world
+closes its pipe without a request (the world ended without finishing, or
+died). It never touches zenoh.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import sys
+import traceback
+from pathlib import Path
+from typing import Any
+
+#: Nice value of the finalizer child: it uses only CPU that nothing else wants.
+FINALIZER_NICE = 19
+
+
+def _preload() -> None:
+    """Import what :func:`rd2oc_swarm.runlog.finalize` needs."""
+    import ot  # noqa: F401 -- the exact transport of the W2 metric
+
+    from rd2oc_swarm import plot, runlog, sim  # noqa: F401
+    from rd2oc_swarm.coverage import metrics  # noqa: F401
+
+    plot._pyplot()
+
+
+def _read_all(fd: int) -> bytes:
+    chunks = []
+    while True:
+        chunk = os.read(fd, 1 << 16)
+        if not chunk:
+            return b"".join(chunks)
+        chunks.append(chunk)
+
+
+def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    with contextlib.suppress(OSError):
+        os.nice(FINALIZER_NICE)
+    try:
+        _preload()
+    except Exception:  # noqa: BLE001 -- the world then writes the files itself
+        traceback.print_exc()
+        return 1
+    raw = _read_all(requests)
+    if not raw:
+        return 0
+    from rd2oc_swarm.errors import Rd2ocError
+    from rd2oc_swarm.runlog import finalize
+
+    try:
+        metrics = finalize(run_dir, json.loads(raw), figure=figure)
+        answer = {"metrics": metrics}
+    except Rd2ocError as exc:
+        answer = {"error": str(exc)}
+    os.write(answers, json.dumps(answer, default=str).encode())
+    return 0
+
+
+class Finalizer:
+    """A forked child that writes the run folder's final files (see the module docstring).
+
+    Parameters
+    ----------
+    run_dir : Path
+    figure : bool
+        Also write ``trajectories.png``.
+
+    Raises
+    ------
+    OSError
+        If the pipes or the fork fail (the caller then writes the files itself).
+    """
+
+    def __init__(self, run_dir: Path, figure: bool) -> None:
+        req_r, req_w = os.pipe()
+        ans_r, ans_w = os.pipe()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the child
+            code = 1
+            try:
+                os.close(req_w)
+                os.close(ans_r)
+                code = _child(Path(run_dir), figure, req_r, ans_w)
+            finally:
+                with contextlib.suppress(Exception):
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                os._exit(code)
+        os.close(req_r)
+        os.close(ans_w)
+        self.pid = pid
+        self._requests: int | None = req_w
+        self._answers: int | None = ans_r
+
+    def finish(self, extra: dict[str, Any]) -> tuple[dict[str, Any] | None, str | None]:
+        """Ask the child to write the files; wait for it.
+
+        Returns
+        -------
+        metrics : dict or None
+            What it wrote (None: it did not; write the files here).
+        error : str or None
+            Its error (:class:`~rd2oc_swarm.errors.Rd2ocError` message) if finalizing failed there.
+        """
+        try:
+            assert self._requests is not None
+            os.write(self._requests, json.dumps(extra).encode())
+            os.close(self._requests)
+            self._requests = None
+            assert self._answers is not None
+            raw = _read_all(self._answers)  # until the child closes its end: answered, or gone
+        except OSError:
+            raw = b""
+        finally:
+            self.close()
+        try:
+            answer = json.loads(raw) if raw else {}
+        except ValueError:
+            answer = {}
+        if "metrics" in answer:
+            return answer["metrics"], None
+        return None, answer.get("error")
+
+    def close(self) -> None:
+        """Let the child go (it exits on its own if no request was sent) and reap it."""
+        if self._requests is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._requests)
+            self._requests = None
+        if self._answers is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._answers)
+            self._answers = None
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(self.pid, 0)
