@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -160,5 +161,31 @@ def test_niceness_is_applied_to_the_agent_process(tmp_path):
                 break
             time.sleep(0.05)
         assert seen == want
+        # alone in its session: where the kernel schedules by session (autogroup), the session gets it too
+        autogroup = Path(f"/proc/{proc.pid}/autogroup")
+        if autogroup.exists():
+            assert autogroup.read_text().split()[-1] == "3"
     finally:
         stop_processes([proc])
+
+
+@pytest.mark.timeout(60)
+def test_an_agent_in_its_shells_session_leaves_the_sessions_nice_value_alone():
+    """Started without a session of its own (as from a shell), --nice renices only the agent."""
+    autogroup = Path("/proc/self/autogroup")
+    if not autogroup.exists():
+        pytest.skip("no autogroup in this kernel")
+    before = autogroup.read_text()
+    endpoint = free_tcp_endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "agent", "--id", "0", "--nice", "4", "--setup-timeout", "2",
+                             "--connect", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=child_env())
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and os.getpriority(os.PRIO_PROCESS, proc.pid) != os.getpriority(os.PRIO_PROCESS, 0) + 4:
+            time.sleep(0.05)
+        assert Path(f"/proc/{proc.pid}/autogroup").read_text() == before  # this test's session, unchanged
+    finally:
+        proc.terminate()  # not a process group leader: by pid
+        proc.wait(timeout=20)
+    assert autogroup.read_text() == before

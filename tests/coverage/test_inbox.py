@@ -19,14 +19,15 @@ SETTINGS = settings(max_examples=120, deadline=None, suppress_health_check=[Heal
 
 
 @st.composite
-def heard(draw: st.DrawFn) -> tuple[list[int], list[LedgerDelta]]:
-    """What an agent hears in a tick: deltas of a few agents that consumed and gossiped."""
+def heard(draw: st.DrawFn, n: int = N, per: int = 4, least: int = 1) -> tuple[list[int], list[LedgerDelta]]:
+    """What an agent hears in a tick: deltas of a few agents that consumed (``least`` to ``per`` of
+    ``n`` samples at a time) and gossiped."""
     n_agents = draw(st.integers(1, 5))
-    ledgers = [Ledger(i, np.full(N, 1.0 / N)) for i in range(n_agents)]
+    ledgers = [Ledger(i, np.full(n, 1.0 / n)) for i in range(n_agents)]
     for _ in range(draw(st.integers(0, 12))):
         i = draw(st.integers(0, n_agents - 1))
         if draw(st.booleans()):
-            idx = draw(st.lists(st.integers(0, N - 1), min_size=1, max_size=4, unique=True))
+            idx = draw(st.lists(st.integers(0, n - 1), min_size=least, max_size=per, unique=True))
             ledgers[i].record(np.array(sorted(idx)), np.full(len(idx), 1e-3))
         else:
             j = draw(st.integers(0, n_agents - 1))
@@ -138,6 +139,21 @@ def ledger_state(led: Ledger) -> tuple:
 def test_merging_flat_inboxes_is_merging_their_deltas(batches, owner, data):
     """merge_flat and delta_for_reports on decoded inboxes give exactly merge_many and delta_for_heard
     on their deltas, for a ledger that already holds some of it."""
+    _check_flat_merges(batches, owner, data, N)
+
+
+BIG = 900
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(batches=st.lists(heard(n=BIG, per=300, least=100), min_size=1, max_size=2), owner=st.integers(0, 4),
+       data=st.data())
+def test_merging_big_flat_inboxes_is_merging_their_deltas(batches, owner, data):
+    """The same with inboxes of hundreds of entries (merge_flat's vectorized and per-column paths)."""
+    _check_flat_merges(batches, owner, data, BIG)
+
+
+def _check_flat_merges(batches, owner, data, N):
     boxes = [decode_inbox(through_msgpack(inbox_to_wire(s, d, N)), N, 64) for s, d in batches]
     a, b = Ledger(owner, np.full(N, 1.0 / N)), Ledger(owner, np.full(N, 1.0 / N))
     for led in (a, b):
