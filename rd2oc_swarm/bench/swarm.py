@@ -158,6 +158,8 @@ class ProcSampler:
         self.pss: dict[int, float] = {}
         self.machine: list[tuple[float, float, float]] = []
         self._lock = threading.Lock()
+        self._sampling = threading.Lock()  # one sample at a time: the thread's, or a caller's (sample_now)
+        self._rounds = itertools.count()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -175,8 +177,16 @@ class ProcSampler:
         if self._thread.is_alive():
             self._thread.join(timeout=5.0)
 
+    def sample_now(self) -> None:
+        """Take a sample at once (e.g. of processes just added: a short run may end before the next round)."""
+        self.sample(next(self._rounds))
+
     def sample(self, round_no: int = 0) -> None:
-        """Take one sample of every process and of the machine."""
+        """Take one sample of every process and of the machine (PSS and threads every ``pss_every`` rounds)."""
+        with self._sampling:
+            self._sample(round_no)
+
+    def _sample(self, round_no: int) -> None:
         now = time.monotonic()
         with self._lock:
             pids = list(self.roles)
@@ -199,7 +209,7 @@ class ProcSampler:
         self.machine.append((now, busy, total))
 
     def _run(self) -> None:
-        for round_no in itertools.count():
+        for round_no in self._rounds:
             self.sample(round_no)
             if self._stop.wait(self.interval):
                 return
@@ -473,6 +483,7 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
         sampler.add(int(pids["world"]), "world")
         for pid in pids["agents"].values():
             sampler.add(int(pid), "agent")
+        sampler.sample_now()  # forked agents of a short run can be gone before the thread's next round
         if probe:
             try:
                 tick_probe = TickProbe(endpoint, swarm, sorted({0, agents - 1}))

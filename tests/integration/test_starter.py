@@ -36,7 +36,7 @@ from rd2oc_swarm.records import load_run
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
 
-from .harness import Launched, wait_until
+from .harness import wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -207,21 +207,6 @@ def test_a_starter_that_fails_is_reported_not_ready(tmp_path):
 
 
 # ------------------------------------------------------------------ through launch
-@pytest.fixture
-def launched(tmp_path):
-    made: list[Launched] = []
-
-    def start(*args: str) -> Launched:
-        sw = Launched(tmp_path, *args)
-        made.append(sw)
-        return sw
-
-    yield start
-    for sw in made:
-        forced = sw.close()
-        assert not forced, f"processes left running (killed): {forced}"
-
-
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("start", ["fork", "exec"])
 def test_launch_reproduces_simulate_either_way_and_leaves_no_starter(launched, start):

@@ -19,24 +19,9 @@ from rd2oc_swarm.runlog import read_journal
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
 
-from .harness import Launched, wait_until
+from .harness import wait_until
 
 pytestmark = pytest.mark.integration
-
-
-@pytest.fixture
-def launched(tmp_path):
-    made: list[Launched] = []
-
-    def start(*args: str) -> Launched:
-        sw = Launched(tmp_path, *args)
-        made.append(sw)
-        return sw
-
-    yield start
-    for sw in made:
-        forced = sw.close()
-        assert not forced, f"processes left running (killed): {forced}"
 
 
 @pytest.mark.timeout(180)

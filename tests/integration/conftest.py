@@ -1,0 +1,24 @@
+"""Fixtures shared by the multi-process tests."""
+
+from __future__ import annotations
+
+import pytest
+
+from .harness import Launched
+
+
+@pytest.fixture
+def launched(tmp_path):
+    """``launched(*args)`` starts ``rd2oc-swarm launch args...``; every launch is closed at the end, and
+    the test fails if one left processes that had to be killed."""
+    made: list[Launched] = []
+
+    def start(*args: str) -> Launched:
+        sw = Launched(tmp_path, *args)
+        made.append(sw)
+        return sw
+
+    yield start
+    for sw in made:
+        forced = sw.close()
+        assert not forced, f"processes left running (killed): {forced}"
