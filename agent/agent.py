@@ -66,6 +66,7 @@ from rd2oc_swarm.control.rd2oc import AgentController
 from rd2oc_swarm.coverage.inbox import Inbox
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
 from rd2oc_swarm.launcher import NO_SHM, quiet_gc
+from rd2oc_swarm.priority import lower_priority
 from rd2oc_swarm.scenario import parse_scenario
 
 #: Most state messages queued; beyond it new ones are dropped and counted.
@@ -381,32 +382,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def nice_own_session(nice: int) -> bool:
-    """Give this process's scheduling group the nice value ``nice``, when the group is its own.
-
-    Where the kernel groups processes by session for scheduling
-    (``/proc/self/autogroup``: autogroup, on by default in many kernels), a
-    process's nice value ranks it only against the processes of its own
-    session: an agent alone in its session (as ``launch`` starts them) would
-    compete with the world at full weight whatever its nice value. So an
-    agent that leads its own session sets the session's nice value too. One
-    started from a shell (a member of the shell's session) leaves it alone.
-
-    Returns
-    -------
-    bool
-        Whether it was set.
-    """
-    if os.getsid(0) != os.getpid():
-        return False
-    try:
-        with open("/proc/self/autogroup", "w", encoding="ascii") as f:
-            f.write(str(nice))
-    except OSError:  # no autogroup in this kernel, or not allowed: the process's own nice value stands
-        return False
-    return True
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m agent`` / ``rd2oc-agent``; returns the exit code."""
     args = build_parser().parse_args(argv)
@@ -422,8 +397,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rd2oc-agent: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if args.nice:
-        os.nice(args.nice)
-        nice_own_session(args.nice)
+        lower_priority(args.nice)
     proc = AgentProcess(args.swarm, args.id, conf, args.setup_timeout, args.world_timeout, key)
 
     def on_signal(signum: int, frame: object) -> None:

@@ -11,10 +11,10 @@ sends the child its extra metrics; the child writes the files and answers
 with the metrics, or with the error. If the child is gone or fails, the world
 writes the files itself (:meth:`Finalizer.finish` returns None).
 
-The child ignores SIGINT and SIGTERM (the launcher signals the world's whole
-process group; the world decides when the run ends) and exits when the world
-closes its pipe without a request (the world ended without finishing, or
-died). It never touches zenoh.
+The child runs in a session of its own at nice 19 (:func:`rd2oc_swarm.priority.lower_priority`),
+ignores SIGINT and SIGTERM (the world decides when the run ends) and exits
+when the world closes its pipe without a request (the world ended without
+finishing, or died). It never touches zenoh.
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ import sys
 import traceback
 from pathlib import Path
 from typing import Any
+
+from rd2oc_swarm.priority import lower_priority
 
 #: Nice value of the finalizer child: it uses only CPU that nothing else wants.
 FINALIZER_NICE = 19
@@ -54,8 +56,9 @@ def _read_all(fd: int) -> bytes:
 def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
-    with contextlib.suppress(OSError):
-        os.nice(FINALIZER_NICE)
+    # A session of its own, at nice 19 (where the kernel schedules by session, a nice value inside the
+    # world's session would only rank it against the world: it would take the world's share when the world waits).
+    lower_priority(FINALIZER_NICE, new_session=True)
     try:
         _preload()
     except Exception:  # noqa: BLE001 -- the world then writes the files itself

@@ -72,3 +72,29 @@ def test_a_finalize_error_comes_back_as_its_message(tmp_path):
     metrics, error = Finalizer(run_dir, figure=False).finish(dict(EXTRA))
     assert metrics is None
     assert error
+
+
+@pytest.mark.timeout(60)
+def test_the_finalizer_yields_to_everything_in_a_session_of_its_own(tmp_path):
+    """Nice 19 in its own session (and that session's nice 19 where the kernel schedules by session):
+    it takes only CPU that no other process wants, not the world's share."""
+    import time
+    from pathlib import Path
+
+    run_dir = _journal(tmp_path, "run")
+    fin = Finalizer(run_dir, figure=False)
+    try:
+        autogroup = Path(f"/proc/{fin.pid}/autogroup")
+
+        def settled() -> bool:  # nice 19 is set first, then the session's (where there is autogroup)
+            return os.getpriority(os.PRIO_PROCESS, fin.pid) == 19 and (
+                not autogroup.exists() or autogroup.read_text().split()[-1] == "19")
+
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not settled():
+            time.sleep(0.02)
+        assert settled()
+        assert os.getsid(fin.pid) == fin.pid != os.getsid(0)
+    finally:
+        fin.close()
+    assert _child_gone(fin.pid)
