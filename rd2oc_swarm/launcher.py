@@ -672,6 +672,54 @@ def admin_request(session: Any, swarm: str, verb: str, payload: bytes, timeout: 
     raise AdminError(f"{verb}: no world of swarm {swarm!r} answered within {timeout:g} s")
 
 
+class StatusWatcher:
+    """An observer's view of a swarm: a client session to ``endpoint``, opened on first use, and the status.
+
+    For tests and benchmarks that watch a swarm from outside its processes.
+
+    Parameters
+    ----------
+    endpoint : str
+        A router endpoint the swarm's world is reachable through.
+    swarm : str
+    open_wait_s : float
+        How long the first use retries opening the session.
+    timeout : float
+        Seconds each status query waits for the world.
+    """
+
+    def __init__(self, endpoint: str, swarm: str, open_wait_s: float = 20.0, timeout: float = 1.0) -> None:
+        self.endpoint = endpoint
+        self.swarm = swarm
+        self.open_wait_s = open_wait_s
+        self.timeout = timeout
+        self._session: Any = None
+
+    @property
+    def session(self) -> Any:
+        """The client session (opened now if it is not yet)."""
+        if self._session is None:
+            from . import bus
+
+            self._session = bus.open_with_retry(bus.zenoh_config("client", connect=[self.endpoint]),
+                                                wait_s=self.open_wait_s)
+        return self._session
+
+    def status(self) -> dict[str, Any] | None:
+        """:func:`query_status`, or None when no valid reply came."""
+        try:
+            return query_status(self.session, self.swarm, timeout=self.timeout)
+        except AdminError:
+            return None
+
+    def close(self) -> None:
+        """Close the session, if open."""
+        if self._session is not None:
+            with contextlib.suppress(Exception):
+                self._session.close()
+            self._session = None
+
+
 def query_status(session: Any, swarm: str, timeout: float = 3.0) -> dict[str, Any]:
     """The world's status reply as a dict (validated; extra fields kept).
 

@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 
 from ..argtypes import non_negative_int, positive_int, seconds
-from ..launcher import child_env, format_ids
+from ..launcher import StatusWatcher, child_env, format_ids
 from ..netns import NetnsError, Star, ip, unavailable_reason
 from .swarm import BenchError, percentiles
 
@@ -118,7 +118,7 @@ class SwarmRun:
         self.observer = f"unixsock-stream/{self.sockdir}/hub.sock"
         self.star = Star(2 if kind == "netns" else 0).open()
         self.launchers: list[_Launcher] = []
-        self._session: Any = None
+        self.watch = StatusWatcher(self.observer, self.swarm, open_wait_s=60.0, timeout=1.0)
         self._scenario_args = list(scenario_args)
         self._launch_args = list(launch_args)
 
@@ -154,21 +154,8 @@ class SwarmRun:
         return t0
 
     # ------------------------------------------------------------ watching
-    @property
-    def session(self) -> Any:
-        if self._session is None:
-            from .. import bus
-
-            self._session = bus.open_with_retry(bus.zenoh_config("client", connect=[self.observer]), wait_s=60.0)
-        return self._session
-
     def status(self) -> dict[str, Any] | None:
-        from ..launcher import AdminError, query_status
-
-        try:
-            return query_status(self.session, self.swarm, timeout=1.0)
-        except AdminError:
-            return None
+        return self.watch.status()
 
     def _failed(self) -> str | None:
         for x in self.launchers:
@@ -223,7 +210,7 @@ class SwarmRun:
         from ..launcher import admin_request
         from ..protocol import encode_stop_request
 
-        admin_request(self.session, self.swarm, "stop", encode_stop_request(self.swarm), timeout=5.0)
+        admin_request(self.watch.session, self.swarm, "stop", encode_stop_request(self.swarm), timeout=5.0)
 
     def counted_bytes(self) -> int:
         """The bytes counted for bandwidth (see the module docstring), summed, before dividing by hops."""
@@ -248,10 +235,7 @@ class SwarmRun:
     # ------------------------------------------------------------ ending
     def close(self) -> None:
         """End the launchers (SIGINT to their groups, SIGKILL after 60 s), then the namespaces."""
-        if self._session is not None:
-            with contextlib.suppress(Exception):
-                self._session.close()
-            self._session = None
+        self.watch.close()
         for x in self.launchers:
             if x.proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):

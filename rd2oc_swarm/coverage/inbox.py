@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,53 +50,54 @@ _I4_MAX = 2**31 - 1
 def flat_parts(delta: LedgerDelta) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One delta's share of an inbox: ``held`` (2, h), ``parts`` (5, p), ``idx``, ``val``, ``stamp``.
 
-    Computed once per delta and kept on it (a delta relayed to many
-    receivers is flattened once).
+    int64, int64, int32, float64 and int64, little-endian.
     """
-    cached = delta.__dict__.get("_flat")
-    if cached is not None:
-        return cached
     held = delta.held
-    held_arr = np.array([sorted(held), [held[q] for q in sorted(held)]], dtype=np.int64).reshape(2, -1)
+    held_arr = np.array([sorted(held), [held[q] for q in sorted(held)]], dtype="<i8").reshape(2, -1)
     order = sorted(delta.agents)
     parts = [delta.agents[q] for q in order]
     table = np.array([[q, a.version, a.since, a.complete, a.n_entries] for q, a in zip(order, parts)],
-                     dtype=np.int64).reshape(-1, 5).T
+                     dtype="<i8").reshape(-1, 5).T
     if parts:
         idx = np.concatenate([a.indices for a in parts]).astype("<i4")
         val = np.concatenate([a.values for a in parts]).astype("<f8")
         stamp = np.concatenate([a.stamps for a in parts]).astype("<i8")
     else:
         idx, val, stamp = np.zeros(0, "<i4"), np.zeros(0, "<f8"), np.zeros(0, "<i8")
-    cached = (held_arr, np.ascontiguousarray(table), idx, val, stamp)
-    object.__setattr__(delta, "_flat", cached)  # frozen dataclass: a cache, not state
-    return cached
+    return held_arr, table, idx, val, stamp
 
 
-def _wire_bytes(delta: LedgerDelta) -> tuple:
-    """:func:`flat_parts` as the bytes an inbox is joined from, row by row; kept on the delta.
+class _DeltaBytes(NamedTuple):
+    """One delta's share of an inbox as bytes, row by row (see :func:`flat_parts`)."""
 
-    ``(h, p, held_max, held_i4_rows, held_i8_rows, parts_rows, idx, val, stamp)``:
-    numbers of held pairs and parts, the largest held id or version (-1 if
-    none), each row of ``held`` as int32 bytes (None if one does not fit)
-    and as int64 bytes, each row of ``parts`` as int64 bytes, and the
-    entries as int32, float64 and int64 bytes.
-    """
+    n_held: int
+    n_parts: int
+    held_i4: tuple[bytes, bytes] | None  # None: an id or version does not fit int32
+    held_i8: tuple[bytes, bytes]
+    parts: tuple[bytes, ...]
+    idx: bytes
+    val: bytes
+    stamp: bytes
+
+
+def _wire_bytes(delta: LedgerDelta) -> _DeltaBytes:
+    """:func:`flat_parts` as bytes, made once per delta and kept on it (a delta relayed to many
+    receivers is encoded once)."""
     cached = delta.__dict__.get("_wire_bytes")
     if cached is not None:
         return cached
     held, parts, idx, val, stamp = flat_parts(delta)
-    held_max = int(held.max()) if held.size else -1
-    i4 = None if held_max > _I4_MAX else tuple(row.astype("<i4").tobytes() for row in held)
-    cached = (held.shape[1], parts.shape[1], held_max, i4, tuple(row.astype("<i8").tobytes() for row in held),
-              tuple(row.astype("<i8").tobytes() for row in parts), idx.astype("<i4").tobytes(),
-              val.astype("<f8").tobytes(), stamp.astype("<i8").tobytes())
+    fits = held.size == 0 or int(held.max()) <= _I4_MAX
+    cached = _DeltaBytes(held.shape[1], parts.shape[1],
+                         tuple(row.astype("<i4").tobytes() for row in held) if fits else None,
+                         tuple(row.tobytes() for row in held), tuple(row.tobytes() for row in parts),
+                         idx.tobytes(), val.tobytes(), stamp.tobytes())  # fmt: skip
     object.__setattr__(delta, "_wire_bytes", cached)  # frozen dataclass: a cache, not state
     return cached
 
 
-def _joined(dtype: str, rows: int, length: int, pieces: list[tuple[bytes, ...]]) -> dict:
-    """A wire array of shape [rows, length] (or [length] when ``rows`` is 0) from each piece's row bytes."""
+def _joined(dtype: str, rows: int, length: int, pieces: list) -> dict:
+    """A wire array of shape [rows, length] from each piece's row bytes (rows 0: shape [length], one bytes per piece)."""
     if rows == 0:
         return {"dtype": dtype, "shape": [length], "data": b"".join(pieces)}
     return {"dtype": dtype, "shape": [rows, length], "data": b"".join([p[r] for r in range(rows) for p in pieces])}
@@ -119,19 +121,19 @@ def inbox_to_wire(senders: Sequence[int], deltas: Sequence[LedgerDelta], n_sampl
         raise ValueError(f"senders and deltas: {len(senders)} senders but {len(deltas)} deltas")
     pieces = [_wire_bytes(d) for d in deltas]
     m = len(pieces)
-    table = np.array([list(senders), [p[0] for p in pieces], [p[1] for p in pieces]], dtype="<i8").reshape(3, m)
+    table = np.array([list(senders), [p.n_held for p in pieces], [p.n_parts for p in pieces]], dtype="<i8").reshape(3, m)
     n_held, n_parts = int(table[1].sum()), int(table[2].sum())
-    n_entries = sum(len(p[7]) for p in pieces) // 8
-    small = all(p[3] is not None for p in pieces)
+    n_entries = sum(len(p.val) for p in pieces) // 8
+    small = all(p.held_i4 is not None for p in pieces)
     return {
         "n": int(n_samples),
         "senders": {"dtype": "<i8", "shape": [3, m], "data": table.tobytes()},
-        "held": _joined("<i4", 2, n_held, [p[3] for p in pieces]) if small
-        else _joined("<i8", 2, n_held, [p[4] for p in pieces]),
-        "parts": _joined("<i8", 5, n_parts, [p[5] for p in pieces]),
-        "idx": _joined("<i4", 0, n_entries, [p[6] for p in pieces]),
-        "val": _joined("<f8", 0, n_entries, [p[7] for p in pieces]),
-        "stamp": _joined("<i8", 0, n_entries, [p[8] for p in pieces]),
+        "held": _joined("<i4", 2, n_held, [p.held_i4 for p in pieces]) if small
+        else _joined("<i8", 2, n_held, [p.held_i8 for p in pieces]),
+        "parts": _joined("<i8", 5, n_parts, [p.parts for p in pieces]),
+        "idx": _joined("<i4", 0, n_entries, [p.idx for p in pieces]),
+        "val": _joined("<f8", 0, n_entries, [p.val for p in pieces]),
+        "stamp": _joined("<i8", 0, n_entries, [p.stamp for p in pieces]),
     }
 
 

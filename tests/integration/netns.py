@@ -30,8 +30,7 @@ from typing import Any
 
 import pytest
 
-from rd2oc_swarm import bus
-from rd2oc_swarm.launcher import AdminError, admin_request, child_env, query_status
+from rd2oc_swarm.launcher import StatusWatcher, admin_request, child_env
 from rd2oc_swarm.netns import Star, remove_stale, unavailable_reason
 from rd2oc_swarm.protocol import encode_stop_request
 
@@ -93,7 +92,7 @@ class HostSwarm:
         self._sockdir = tempfile.mkdtemp(prefix="r2o")
         self.observer_endpoint = f"unixsock-stream/{self._sockdir}/hub.sock"
         self.launchers: list[Launcher] = []
-        self._session: Any = None
+        self.watch = StatusWatcher(self.observer_endpoint, self.swarm, open_wait_s=20.0, timeout=2.0)
         common = [sys.executable, "-m", "rd2oc_swarm.cli", "launch", "--swarm", self.swarm, *scenario_args]
         self.hub = self._start("hub", star.hub, [
             *common, "--pieces", "router,world", "--router-config", str(HUB_CONFIG),
@@ -137,18 +136,8 @@ class HostSwarm:
                    f"every launcher to exit:\n{self.text()}")  # fmt: skip
         return [x.proc.returncode for x in self.launchers]
 
-    @property
-    def session(self) -> Any:
-        if self._session is None:
-            conf = bus.zenoh_config("client", connect=[self.observer_endpoint])
-            self._session = bus.open_with_retry(conf, wait_s=20.0)
-        return self._session
-
     def status(self) -> dict[str, Any] | None:
-        try:
-            return query_status(self.session, self.swarm, timeout=2.0)
-        except AdminError:
-            return None
+        return self.watch.status()
 
     def wait_status(self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str) -> dict[str, Any]:
         def check() -> dict[str, Any] | None:
@@ -161,15 +150,12 @@ class HostSwarm:
 
     def stop(self) -> None:
         """Ask the world to end the run (``rd2oc-swarm stop``)."""
-        admin_request(self.session, self.swarm, "stop", encode_stop_request(self.swarm), timeout=5.0)
+        admin_request(self.watch.session, self.swarm, "stop", encode_stop_request(self.swarm), timeout=5.0)
 
     # ------------------------------------------------------------ cleanup
     def close(self) -> list[str]:
         """End every launcher (SIGINT to its group, SIGKILL after 60 s); the ones that had to be killed."""
-        if self._session is not None:
-            with contextlib.suppress(Exception):
-                self._session.close()
-            self._session = None
+        self.watch.close()
         for x in self.launchers:
             if x.proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
