@@ -173,9 +173,10 @@ class AgentCore:
         # oldest first; each sender's newest delta is what its versions are read from
         c.incoming_inboxes([inbox for _, inbox in decoded])
         newest = decoded[-1][0]
+        # decode() checked x (shape (n,), on the manifold) and v (tangent at x): no second check
         if newest.tick > 0:
-            c.consume(newest.x)
-        u = np.zeros(self.n) if newest.final else c.plan(newest.x, newest.v).u
+            c.consume(newest.x, check=False)
+        u = np.zeros(self.n) if newest.final else c.plan(newest.x, newest.v, check=False).u
         delta = c.outgoing()
         # its own values, valid by construction (the world validates what arrives)
         msg = protocol.trusted(
@@ -198,7 +199,8 @@ class AgentProcess:
         self.conf = conf
         self.setup_timeout = setup_timeout
         self.world_timeout = world_timeout
-        self.events: queue.Queue = queue.Queue(maxsize=STATE_QUEUE)
+        # a SimpleQueue (C): a Queue's Python-level locking cost about as much as the rest of the hand-over
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.dropped = 0
         self.stop_signal: int | None = None
         self._logged_rejects = 0
@@ -207,10 +209,10 @@ class AgentProcess:
         print(f"rd2oc-agent[{self.swarm}/{self.agent_id}]: {text}", file=sys.stderr, flush=True)
 
     def _put(self, event: tuple) -> None:
-        try:
-            self.events.put_nowait(event)
-        except queue.Full:
+        if self.events.qsize() >= STATE_QUEUE:
             self.dropped += 1
+        else:
+            self.events.put(event)
 
     def query_setup(self, session: Any, deadline: float) -> protocol.SetupMsg | None:
         """Ask the world for this agent's setup until it answers or ``deadline`` (monotonic) passes.

@@ -191,7 +191,7 @@ class World:
         self.steps = scenario.steps
         self.n = self.core.n
         self.n_samples = int(self.core.samples.shape[0])
-        self.events: queue.Queue = queue.Queue(maxsize=EVENT_QUEUE)
+        self.events: queue.SimpleQueue = queue.SimpleQueue()  # C: cheaper hand-over than a Queue
         self.dropped = _Counter()
         self.rejected = 0
         self.late = 0
@@ -232,10 +232,11 @@ class World:
 
     # ================================================================ callbacks (zenoh threads)
     def _put(self, event: tuple) -> None:
-        try:
-            self.events.put_nowait(event)
-        except queue.Full:
+        # (callbacks of several subscribers may both pass the check: the bound holds to within their number)
+        if self.events.qsize() >= EVENT_QUEUE:
             self.dropped.add()
+        else:
+            self.events.put(event)
 
     def _on_control(self, sample: Any) -> None:
         self._put(("control", str(sample.key_expr), sample.payload.to_bytes()))

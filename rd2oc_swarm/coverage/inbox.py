@@ -30,6 +30,8 @@ that does not validate (the same rules as :meth:`LedgerDelta.from_wire`).
 
 from __future__ import annotations
 
+import ctypes
+import importlib.util
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -40,6 +42,26 @@ from ..errors import ProtocolError
 from .ledger import MAX_ID, MAX_SAMPLES, MAX_VERSION, MAX_WIRE_AGENTS, AgentDelta, LedgerDelta
 from .ledger import wire_array as _wire_array
 
+
+
+def _load_check() -> ctypes._CFuncPtr:
+    """The C function ``rd2oc_inbox_check`` of the extension module ``_inbox_check`` (see ``_inbox_check.c``)."""
+    spec = importlib.util.find_spec("rd2oc_swarm.coverage._inbox_check")
+    if spec is None or spec.origin is None:
+        raise ImportError(
+            "rd2oc_swarm.coverage._inbox_check (the compiled inbox check) is missing: "
+            "build it with `python setup.py build_ext --inplace` or reinstall the package"
+        )
+    fn = ctypes.CDLL(spec.origin).rd2oc_inbox_check
+    # the arrays that are views of the message's bytes go as those bytes (c_char_p), the others as int64 pointers
+    i64, raw, mine = ctypes.c_int64, ctypes.c_char_p, ctypes.POINTER(ctypes.c_int64)
+    fn.argtypes = [i64, i64, i64, i64, raw, i64, mine, i64, raw, i64, mine, raw, raw, mine]
+    fn.restype = i64
+    return fn
+
+
+_c_check = _load_check()
+_int64_at = ctypes.c_int64.from_buffer
 _KEYS = frozenset({"n", "senders", "held", "parts", "idx", "val", "stamp"})
 _I8 = ("<i8",)
 #: ``held`` travels as int32 when every id and version fits (they are small in practice: half the bytes).
@@ -146,6 +168,8 @@ def _segments(counts: np.ndarray, total: int, name: str, where: str) -> np.ndarr
     """Start offsets of consecutive segments of ``counts`` (>= 0, summing to ``total``), shape [len + 1]."""
     if (counts < 0).any():
         raise ProtocolError(f"{where}: {name}[{_first(counts < 0)}] is negative")
+    if (counts > total).any():  # (also keeps the sum below from wrapping around)
+        raise ProtocolError(f"{where}: {name}[{_first(counts > total)}] is more than the {total} there are")
     ptr = np.zeros(counts.shape[0] + 1, dtype=np.int64)
     np.cumsum(counts, out=ptr[1:])
     if ptr[-1] != total:
@@ -263,6 +287,26 @@ def decode_inbox(obj: object, n_samples: int, max_senders: int) -> Inbox:
 
 
 def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
+    n, senders, held, parts, idx, val, stamp = _structure(obj, n_samples, max_senders)
+    assert isinstance(obj, dict)  # _structure checked it (and that each "data" is bytes of the right length)
+    ptrs = _check_fast(n, obj["senders"]["data"], held, obj["parts"]["data"], idx, obj["val"]["data"], obj["stamp"]["data"],
+                       senders.shape[1], parts.shape[1])
+    if ptrs is None:
+        _check_values(n, senders, held, parts, idx, val, stamp)  # names what is wrong
+        raise ProtocolError("inbox: a value rule fails (the fast check and the reference disagree)")
+    held_ptr, part_ptr = ptrs
+    for arr in (idx, val, stamp):
+        arr.flags.writeable = False
+    return Inbox(n, senders[0], held, held_ptr, parts, part_ptr, idx, val, stamp)
+
+
+def _structure(obj: object, n_samples: int, max_senders: int) -> tuple[int, np.ndarray, ...]:
+    """The inbox map's seven fields, their keys, dtypes, shapes and lengths checked.
+
+    Returns ``n`` and the arrays ``senders`` (3, m), ``held`` (2, H), ``parts``
+    (5, P), ``idx``, ``val``, ``stamp`` (E), C-contiguous int64 (``val``
+    float64), their values not yet checked.
+    """
     where = "inbox"
     if not isinstance(obj, dict):
         raise ProtocolError(f"{where}: expected a map, got {type(obj).__name__}")
@@ -279,17 +323,48 @@ def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
     held = _wire_array(obj["held"], f"{where}.held", ("<i4", "<i8"), 2, max_parts).astype(np.int64)
     parts = _wire_array(obj["parts"], f"{where}.parts", _I8, 5, max_parts)
     e_max = max(parts.shape[1], 1) * n
-    idx = _wire_array(obj["idx"], f"{where}.idx", ("<i4", "<i8"), None, e_max)
+    idx = _wire_array(obj["idx"], f"{where}.idx", ("<i4", "<i8"), None, e_max).astype(np.int64)
     val = _wire_array(obj["val"], f"{where}.val", ("<f8",), None, e_max)
     stamp = _wire_array(obj["stamp"], f"{where}.stamp", _I8, None, e_max)
-    n_entries = idx.shape[0]
-    if not val.shape[0] == stamp.shape[0] == n_entries:
-        raise ProtocolError(f"{where}: idx, val and stamp differ in length ({n_entries}, {val.shape[0]}, {stamp.shape[0]})")
+    if not val.shape[0] == stamp.shape[0] == idx.shape[0]:
+        raise ProtocolError(f"{where}: idx, val and stamp differ in length ({idx.shape[0]}, {val.shape[0]}, {stamp.shape[0]})")
+    return n, senders, held, parts, idx, val.astype(np.float64, copy=False), stamp
 
+
+def _at(arr: np.ndarray) -> ctypes.c_int64 | None:
+    """A writable int64 array for a ``POINTER(c_int64)`` argument (None for an empty one)."""
+    return _int64_at(arr) if arr.size else None
+
+
+def _check_fast(n: int, senders: bytes, held: np.ndarray, parts: bytes, idx: np.ndarray, val: bytes, stamp: bytes,
+                m: int, n_parts: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every value rule at once, in C (``_inbox_check.c``): ``(held_ptr, part_ptr)``, or None if one fails.
+
+    ``held`` and ``idx`` as :func:`_structure` returns them (writable int64
+    copies); ``senders``, ``parts``, ``val`` and ``stamp`` the message's own
+    bytes, of lengths :func:`_structure` checked (``m`` senders, ``n_parts`` parts).
+    """
+    ptrs = np.empty((2, m + 1), dtype=np.int64)
+    ok = _c_check(n, MAX_ID, MAX_VERSION, m, senders, held.shape[1], _at(held), n_parts, parts, idx.shape[0], _at(idx),
+                  val, stamp, _int64_at(ptrs))
+    return (ptrs[0], ptrs[1]) if ok else None
+
+
+def _check_values(n: int, senders: np.ndarray, held: np.ndarray, parts: np.ndarray, idx: np.ndarray, val: np.ndarray,
+                  stamp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every value rule, in numpy, the reference of :func:`_check_fast`: ``(held_ptr, part_ptr)``.
+
+    Raises
+    ------
+    ProtocolError
+        Naming the first rule that fails.
+    """
+    where = "inbox"
+    n_entries = idx.shape[0]
     ids = senders[0]
     if ((ids < 0) | (ids > MAX_ID)).any():
         raise ProtocolError(f"{where}.senders[0, {_first((ids < 0) | (ids > MAX_ID))}]: not an agent id in [0, {MAX_ID}]")
-    if m > 1 and (ids[1:] <= ids[:-1]).any():
+    if ids.shape[0] > 1 and (ids[1:] <= ids[:-1]).any():
         raise ProtocolError(f"{where}.senders[0]: senders must be strictly increasing (one delta each)")
     held_ptr = _segments(senders[1], held.shape[1], "held counts (senders[1])", where)
     part_ptr = _segments(senders[2], parts.shape[1], "entry counts (senders[2])", where)
@@ -317,7 +392,6 @@ def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
         raise ProtocolError(f"{where}.parts[4, {_first(counts > n)}]: more entries than the {n} samples")
     entry_ptr = _segments(counts, n_entries, "entry counts (parts[4])", where)
 
-    idx = idx.astype(np.int64)
     bad = (idx < 0) | (idx >= n) | _increasing_within(idx, entry_ptr)
     if bad.any():
         j = _first(bad)
@@ -331,11 +405,7 @@ def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
     if bad.any():
         j = _first(bad)
         raise ProtocolError(f"{where}.stamp[{j}]: {int(stamp[j])} is not in (since, version] = ({int(lo[j])}, {int(hi[j])}]")
-
-    for arr in (idx, val, stamp):
-        arr.flags.writeable = False
-    val = val.astype(np.float64, copy=False)
-    return Inbox(n, ids, held, held_ptr, np.ascontiguousarray(parts), part_ptr, idx, val, stamp)
+    return held_ptr, part_ptr
 
 
 def _deltas(n: int, ids: np.ndarray, held: np.ndarray, held_ptr: np.ndarray, parts: np.ndarray, part_ptr: np.ndarray,

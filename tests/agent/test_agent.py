@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import agent.agent as agent_module
 from agent.agent import AgentCore
 from rd2oc_swarm import protocol
 from rd2oc_swarm.errors import ConfigError
@@ -101,6 +102,15 @@ def test_queued_states_are_merged_and_only_the_newest_is_planned(world):
     control, final = agent.handle(payloads)
     assert control.tick == 2 and not final
     assert agent.controller.steps == 1
+
+
+def test_states_beyond_the_queue_bound_are_dropped_and_counted(monkeypatch):
+    monkeypatch.setattr(agent_module, "STATE_QUEUE", 2)
+    proc = agent_module.AgentProcess(SWARM, 0, conf=None, setup_timeout=1.0, world_timeout=1.0)
+    for k in range(4):
+        proc._put(("state", bytes([k])))
+    assert proc.events.qsize() == 2 and proc.dropped == 2
+    assert [proc.events.get_nowait() for _ in range(2)] == [("state", b"\x00"), ("state", b"\x01")]
 
 
 def test_the_final_state_consumes_and_ends(world):

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.coverage.inbox import decode_inbox, inbox_from_wire, inbox_to_wire
+from rd2oc_swarm.coverage.inbox import _check_fast, _check_values, _structure, decode_inbox, inbox_from_wire, inbox_to_wire
 from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
 from rd2oc_swarm.errors import ProtocolError
 
@@ -114,6 +114,123 @@ def test_any_mutation_gives_a_protocol_error_or_a_valid_inbox(data):
     for _, d in out:  # whatever got through is a delta a ledger can take
         assert d.n_samples == N
         copy.deepcopy(Ledger(9, np.full(N, 1.0 / N))).merge(d)
+
+
+# values that sit on or next to the bounds of the rules (ids, versions, counts, indices, stamps, masses)
+edge_int = st.sampled_from([-(2**62), -2, -1, 0, 1, 2, 3, N - 1, N, N + 1, 2**31 - 1, 2**32 - 1, 2**32, 2**53,
+                            2**53 + 1, 2**62]) | st.integers(-3, 40)
+edge_float = st.sampled_from([0.0, -0.0, -1e-300, 1e-3, float("inf"), float("-inf"), float("nan")]) | st.floats()
+ROWS = {"senders": 3, "held": 2, "parts": 5, "idx": 0, "val": 0, "stamp": 0}
+
+
+@st.composite
+def value_mutated(draw: st.DrawFn) -> dict:
+    """A valid inbox map (any ``heard``) with up to three values replaced: by values near the rules'
+    bounds, or by a value the inbox holds somewhere (a stamp set to its part's ``since``, say), give or take one."""
+    senders, deltas = draw(heard())
+    obj = inbox_to_wire(senders, deltas, N)
+    for _ in range(draw(st.integers(1, 3))):
+        key = draw(st.sampled_from(sorted(ROWS)))
+        arr = np.frombuffer(obj[key]["data"], dtype=obj[key]["dtype"]).copy()
+        if arr.size == 0:
+            continue
+        if key == "val":
+            arr[draw(st.integers(0, arr.size - 1))] = draw(edge_float)
+        else:
+            j = draw(st.integers(0, arr.size - 1))
+            kind = draw(st.sampled_from(["edge", "neighbour", "anywhere"]))
+            if kind == "edge":
+                value = draw(edge_int)
+            else:
+                if kind == "neighbour":  # the "strictly increasing" rules
+                    pool = [int(arr[i]) for i in (j - 1, j + 1) if 0 <= i < arr.size]
+                else:  # e.g. a stamp set to its part's since
+                    pool = [int(v) for k in ROWS if k != "val" for v in np.frombuffer(obj[k]["data"], obj[k]["dtype"])]
+                value = draw(st.sampled_from(pool or [0])) + draw(st.sampled_from([-1, 0, 0, 1]))
+            arr = arr.astype(np.int64)  # (held and idx may travel as int32: widen to take any value)
+            arr[j] = value
+            obj[key]["dtype"] = "<i8"
+        obj[key]["data"] = arr.tobytes()
+    return obj
+
+
+@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(obj=value_mutated())
+def test_the_c_check_gives_the_verdict_and_tables_of_the_numpy_rules(obj):
+    """``_check_fast`` (C) accepts exactly what ``_check_values`` (numpy, the reference) accepts, with the same tables."""
+    n, senders, held, parts, idx, val, stamp = _structure(obj, N, 64)
+    fast = _check_fast(n, obj["senders"]["data"], held, obj["parts"]["data"], idx, obj["val"]["data"],
+                       obj["stamp"]["data"], senders.shape[1], parts.shape[1])
+    try:
+        ref = _check_values(n, senders, held, parts, idx, val, stamp)
+    except ProtocolError:
+        ref = None
+    assert (fast is None) == (ref is None)
+    if ref is not None:
+        assert fast[0].tolist() == ref[0].tolist() and fast[1].tolist() == ref[1].tolist()
+
+
+def set_value(obj: dict, key: str, row: int, col: int, value: float) -> dict:
+    """``obj`` with ``obj[key][row, col] = value`` (widened to int64 / float64)."""
+    dtype = "<f8" if key == "val" else "<i8"
+    arr = np.frombuffer(obj[key]["data"], obj[key]["dtype"]).astype(dtype).reshape(obj[key]["shape"])
+    arr[(row, col) if arr.ndim == 2 else col] = value
+    obj[key]["dtype"], obj[key]["data"] = dtype, arr.tobytes()
+    return obj
+
+
+# valid_wire(): senders [[2, 4], [1, 2], [1, 2]], held [[2, 2, 4], [1, 1, 1]],
+# parts [[2, 2, 4], [1, 1, 1], [0, 0, 0], [1, 1, 1], [2, 2, 1]], idx [1, 5, 1, 5, 3], stamp [1, 1, 1, 1, 1]
+ONE_RULE_BROKEN = [
+    ("senders", 0, 1, 2, r"senders must be strictly increasing"),
+    ("senders", 0, 1, 2**32, r"senders\[0, 1\]: not an agent id"),
+    ("senders", 1, 0, 2, r"held counts \(senders\[1\]\) add up to 4, but there are 3"),
+    ("held", 0, 2, 2, r"held\[0, 2\]: expected strictly increasing agent ids"),
+    ("held", 1, 0, 2**53 + 1, r"held\[1, 0\]: expected a version in"),
+    ("parts", 0, 2, 2, r"parts\[0, 2\]: expected strictly increasing agent ids"),
+    ("parts", 2, 0, -1, r"parts\[2, 0\]: since not in"),
+    ("parts", 3, 1, 2, r"parts\[3, 1\]: complete 2 exceeds version 1"),
+    ("parts", 4, 0, 1, r"entry counts \(parts\[4\]\) add up to 4, but there are 5"),
+    ("idx", 0, 1, 1, r"idx\[1\]: 1 is not a sample index in \[0, 12\) increasing within its part"),
+    ("idx", 0, 4, N, r"idx\[4\]: 12 is not a sample index"),
+    ("val", 0, 3, -1e-300, r"val\[3\]: expected finite consumed mass >= 0"),
+    ("val", 0, 0, float("inf"), r"val\[0\]: expected finite consumed mass >= 0, got inf"),
+    ("stamp", 0, 2, 0, r"stamp\[2\]: 0 is not in \(since, version\] = \(0, 1\]"),
+    ("stamp", 0, 4, 2, r"stamp\[4\]: 2 is not in"),
+]
+
+
+@pytest.mark.parametrize(("key", "row", "col", "value", "message"), ONE_RULE_BROKEN)
+def test_each_rule_is_kept_by_both_checks(key, row, col, value, message):
+    obj = set_value(valid_wire(), key, row, col, value)
+    n, senders, held, parts, idx, _, _ = _structure(obj, N, 64)
+    assert _check_fast(n, obj["senders"]["data"], held, obj["parts"]["data"], idx, obj["val"]["data"],
+                       obj["stamp"]["data"], senders.shape[1], parts.shape[1]) is None
+    with pytest.raises(ProtocolError, match=message):
+        decode_inbox(obj, N, 64)
+
+
+def test_a_rejected_value_is_named_by_the_reference_rules():
+    obj = valid_wire()
+    val = np.frombuffer(obj["val"]["data"], "<f8").copy()
+    val[0] = float("nan")
+    obj["val"]["data"] = val.tobytes()
+    with pytest.raises(ProtocolError, match=r"inbox.val\[0\]: expected finite consumed mass >= 0, got nan"):
+        decode_inbox(obj, N, 64)
+
+
+def test_counts_that_add_up_only_around_int64_are_refused():
+    """Four part counts of 2**62 add up to 0 parts in int64 arithmetic: both checks must refuse them."""
+    obj = through_msgpack(inbox_to_wire([0, 1, 2, 3], [Ledger(i, np.full(N, 1.0 / N)).delta() for i in range(4)], N))
+    table = np.frombuffer(obj["senders"]["data"], "<i8").reshape(3, 4).copy()
+    assert table[2].tolist() == [0, 0, 0, 0] and obj["parts"]["shape"] == [5, 0]
+    table[2] = 2**62
+    obj["senders"]["data"] = table.tobytes()
+    with pytest.raises(ProtocolError, match=r"entry counts \(senders\[2\]\)\[0\] is more than the 0 there are"):
+        decode_inbox(obj, N, 64)
+    n, senders, held, parts, idx, _, _ = _structure(obj, N, 64)
+    assert _check_fast(n, obj["senders"]["data"], held, obj["parts"]["data"], idx, obj["val"]["data"],
+                       obj["stamp"]["data"], senders.shape[1], parts.shape[1]) is None
 
 
 def test_the_receiver_checks_the_number_of_samples_and_senders():

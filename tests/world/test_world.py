@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from rd2oc_swarm import keys, protocol
 from rd2oc_swarm.coverage.ledger import LedgerDelta
+import world.world as world_module
 from world.world import World
 
 from .helpers import small
@@ -94,6 +95,16 @@ def test_garbage_controls_and_queries_are_counted(tmp_path_factory, payload):
         assert q.errors and not q.replies
     assert w.rejected == before + 5
     assert w.controls == {} and w.awaiting == {0} and w.stop_requested is None
+
+
+def test_events_beyond_the_queue_bound_are_dropped_and_counted(world, monkeypatch):
+    monkeypatch.setattr(world_module, "EVENT_QUEUE", 3)
+    for i in range(5):
+        world._put(("alive", keys.alive_key(SW, i), True))
+    assert world.events.qsize() == 3 and world.rejected_messages == 2
+    world.drain()
+    world._put(("alive", keys.alive_key(SW, 0), False))  # room again
+    assert world.events.qsize() == 1 and world.rejected_messages == 2
 
 
 def test_controls_are_checked_against_what_the_world_knows(world):
