@@ -7,6 +7,9 @@ its configuration with :func:`zenoh_config`, in this order:
    (JSON5, any zenoh setting);
 2. the process's mode (``"router"`` or ``"client"``), always;
 3. multicast scouting off, unless the file sets ``scouting/multicast/enabled``;
+   and then, unless the file sets ``scouting/delay``, no scouting delay (in
+   router and peer mode zenoh's ``open`` otherwise waits 500 ms for peers
+   that multicast would find: with it off, only a wait at start-up);
 4. ``--listen`` / ``--connect`` endpoints, when given on the command line;
    otherwise the file's, if it sets them; otherwise the defaults below;
 5. the link lease (``transport/link/tx/lease``, ms), when given;
@@ -147,6 +150,8 @@ def zenoh_config(
     _set(conf, "mode", json.dumps(mode), "mode")
     if conf.get_json("scouting/multicast/enabled") == "null":
         _set(conf, "scouting/multicast/enabled", "false", "scouting")
+    if conf.get_json("scouting/multicast/enabled") == "false" and conf.get_json("scouting/delay") == "null":
+        _set(conf, "scouting/delay", "0", "scouting")
     for key, given, default in (
         ("listen/endpoints", listen, default_listen),
         ("connect/endpoints", connect, default_connect),

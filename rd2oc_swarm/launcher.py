@@ -1304,7 +1304,11 @@ def _supervise(session: Any, opts: LaunchOptions, world: subprocess.Popen | None
                     foreign_alive[i] = a["alive"]
             except AdminError:
                 pass
-        time.sleep(0.1)
+        if world is not None:  # (wakes as soon as the world exits: the end of a run is noticed at once)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                world.wait(timeout=0.1)
+        else:
+            time.sleep(0.1)
 
 
 def _starter_died(starter: AgentStarter, when: str) -> str:

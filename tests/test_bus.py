@@ -68,6 +68,14 @@ def test_file_that_sets_multicast_off_keeps_it_off(tmp_path: Path) -> None:
     assert get(bus.zenoh_config("client", config_file=path), "scouting/multicast/enabled") is False
 
 
+def test_no_scouting_delay_without_multicast_unless_the_file_sets_one(tmp_path: Path) -> None:
+    assert get(bus.zenoh_config("router"), "scouting/delay") == 0
+    assert get(bus.zenoh_config("router", config_file=write(tmp_path, "{ scouting: { delay: 250 } }")), "scouting/delay") == 250
+    on = write(tmp_path, "{ scouting: { multicast: { enabled: true } } }")
+    assert get(bus.zenoh_config("router", config_file=on), "scouting/delay") is None  # zenoh's own default
+    assert get(bus.zenoh_config("router", overrides=[("scouting/delay", "100")]), "scouting/delay") == 100
+
+
 def test_overrides_apply_last() -> None:
     conf = bus.zenoh_config("client", lease_ms=2000, overrides=[("transport/link/tx/lease", "4000"), ("scouting/multicast/enabled", "true")])
     assert get(conf, "transport/link/tx/lease") == 4000

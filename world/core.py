@@ -51,6 +51,7 @@ import numpy as np
 
 from rd2oc_swarm.control.rd2oc import alpha_for, update
 from rd2oc_swarm.coverage.ledger import LedgerDelta
+from rd2oc_swarm.coverage.progress import coverage_progress
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import Scenario
 from rd2oc_swarm.sim import belief_from_rows, build_target, check_runnable, initial_states, neighbours
@@ -225,7 +226,6 @@ class WorldCore:
             self.bodies[i] = self._body(i, x0[i], v0[i], alpha, scenario.capacities[i])
         self.tick = 0
         self.team_belief = self.beta0.copy()
-        self._coverage_progress = None
 
     # ------------------------------------------------------------- bodies
     def _body(self, i: int, x: np.ndarray, v: np.ndarray, alpha: float, capacity: int) -> Body:
@@ -382,12 +382,8 @@ class WorldCore:
         return result
 
     def _refresh_belief(self) -> tuple[float, np.ndarray]:
-        if self._coverage_progress is None:
-            from rd2oc_swarm.coverage.metrics import coverage_progress
-
-            self._coverage_progress = coverage_progress
         rows = [b.consumed for _, b in sorted(self.bodies.items()) if b.joined_at is not None or b.active]
         belief = belief_from_rows(self.beta0, rows) if rows else self.beta0.copy()
         changed = np.flatnonzero(belief != self.team_belief).astype(np.int64)
         self.team_belief = belief
-        return float(self._coverage_progress(belief, self.beta0)), changed
+        return float(coverage_progress(belief, self.beta0)), changed

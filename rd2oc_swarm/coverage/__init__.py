@@ -1,7 +1,8 @@
 """Stage C and the coverage side of D2OC: target samples, ledgers, metrics.
 
-The metrics (which need scipy and POT) load on first use, so that an agent
-process, which needs only the ledger, imports neither.
+The W2 metrics (which need scipy and POT) load on first use, so that an agent
+process, which needs only the ledger, and the world, which needs only the
+coverage progress, import neither.
 """
 
 from __future__ import annotations
@@ -10,12 +11,13 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from .ledger import AgentDelta, Ledger, LedgerDelta
+from .progress import coverage_progress
 from .targets import Target, load_target, save_target, uniform_target, wrapped_gaussian_mixture
 
 if TYPE_CHECKING:
-    from .metrics import GroundCost, W2Result, coverage_progress, w2, w2_result, w2_static
+    from .metrics import GroundCost, W2Result, w2, w2_result, w2_static
 
-_LAZY = {"GroundCost", "W2Result", "coverage_progress", "w2", "w2_pair", "w2_result", "w2_static"}
+_LAZY = {"GroundCost", "W2Result", "w2", "w2_pair", "w2_result", "w2_static"}
 
 __all__ = [
     "AgentDelta",

@@ -40,7 +40,7 @@ from .. import sim
 from ..argtypes import non_negative_int, positive_int  # noqa: F401  (positive_int: used by the experiments)
 from ..control.rd2oc import AgentController, StageAResult, update
 from ..coverage.ledger import LedgerDelta
-from ..coverage.metrics import coverage_progress
+from ..coverage.progress import coverage_progress
 from ..coverage.targets import Target
 from ..errors import ConfigError, Rd2ocError
 from ..manifolds.base import Manifold

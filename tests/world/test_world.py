@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import msgpack
 import numpy as np
 import pytest
@@ -165,3 +168,20 @@ def test_add_kill_stop(world):
     q = _Query(protocol.encode_stop_request(SW))
     world._handle_query("stop", q)
     assert protocol.decode_stop_reply(q.replies[0], SW) and world.stop_requested == "stop"
+
+
+def test_the_world_runs_ticks_without_scipy_matplotlib_or_pot():
+    """Those load only in the finalizer (W2, the figure): the world's own start-up stays short."""
+    code = (
+        "import sys\n"
+        "import world.world, world.__main__\n"
+        "from world.core import WorldCore\n"
+        "from tests.world.helpers import small\n"
+        "core = WorldCore(small('paper', agents=3, samples=50, steps=3))\n"
+        "ids = [core.place(i).id for i in range(3)]\n"
+        "for i in ids: core.bodies[i].set_up = core.bodies[i].alive = True\n"
+        "for k in range(3): core.step(core.active_ids(), {i: core.take_inbox(i) for i in core.active_ids()}, {})\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'matplotlib', 'ot'}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]"
