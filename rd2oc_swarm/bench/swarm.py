@@ -614,6 +614,10 @@ def tick_figures(run: dict[str, Any]) -> dict[str, Any]:
     return {"tick_ms": percentiles(durations), "loop_s": run["loop_s"], "ticks": int(walls.size)}
 
 
+#: Most ticks with misses listed by :func:`miss_figures`.
+MISSED_TICKS = 50
+
+
 def miss_figures(run: dict[str, Any]) -> dict[str, Any]:
     """Misses over the agent-ticks that expected a control (every present agent, ticks 0..K-1)."""
     m = run["metrics"]
@@ -628,6 +632,8 @@ def miss_figures(run: dict[str, Any]) -> dict[str, Any]:
         "misses": n_miss,
         "missed_pct": 100.0 * n_miss / due if due else None,
         "ticks_with_miss_pct": 100.0 * float(misses[:-1].any(axis=1).sum()) / ticks,
+        # [tick, agents that missed it]: whether misses cluster (a costly tick) or spread out
+        "missed_ticks": [[int(k), int(misses[k].sum())] for k in np.flatnonzero(misses[:-1].any(axis=1))[:MISSED_TICKS]],
         "late_controls": m.get("late_controls"),
         "overruns": m.get("overruns"),
         "rejected_messages": m.get("rejected_messages"),
@@ -758,6 +764,8 @@ def _launch_lines(s: dict[str, Any]) -> list[str]:
         f"{_f(m['ticks_with_miss_pct'])} %, late controls {m['late_controls']}, overruns {m['overruns']}, "
         f"rejected {m['rejected_messages']}",
     ]
+    if m["missed_ticks"]:
+        lines.append("  ticks with misses (tick: agents): " + ", ".join(f"{k}: {n}" for k, n in m["missed_ticks"]))
     if p:
         lines += [
             f"  control latency after the tick's first state (probe): {_pct(p['latency_ms'], 'ms')}; "

@@ -48,6 +48,7 @@ def _check_launch(s: dict, agents: int, steps: int) -> None:
     m = s["misses"]
     assert m["agents_present"] == agents and m["agent_ticks"] == agents * steps
     assert 0 <= m["misses"] <= m["agent_ticks"] and 0.0 <= m["missed_pct"] <= 100.0
+    assert sum(n for _, n in m["missed_ticks"]) == m["misses"]  # (a short run: fewer ticks with misses than listed)
     assert m["complete"] is True and m["rejected_messages"] == 0
     p = s["probe"]
     lat = p["latency_ms"]

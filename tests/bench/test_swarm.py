@@ -1,0 +1,30 @@
+"""Figures of ``bench swarm`` computed from a run's arrays (no processes)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rd2oc_swarm.bench.swarm import MISSED_TICKS, miss_figures
+
+
+def _run(misses: np.ndarray) -> dict:
+    present = np.ones_like(misses, dtype=bool)
+    return {"metrics": {"misses": int(misses[:-1].sum())}, "present": present, "misses": misses}
+
+
+def test_missed_ticks_name_each_tick_with_its_count_of_agents():
+    misses = np.zeros((11, 4), dtype=bool)  # ticks 0..10, the last one final
+    misses[3, [0, 2]] = True
+    misses[7, :] = True
+    misses[10, 1] = True  # the final tick expects no control: not a miss
+    m = miss_figures(_run(misses))
+    assert m["missed_ticks"] == [[3, 2], [7, 4]]
+    assert m["misses"] == 6 and m["agent_ticks"] == 40 and m["missed_pct"] == 15.0
+    assert m["ticks_with_miss_pct"] == 20.0
+
+
+def test_missed_ticks_are_capped_and_empty_without_misses():
+    assert miss_figures(_run(np.zeros((5, 2), dtype=bool)))["missed_ticks"] == []
+    many = np.ones((MISSED_TICKS + 10, 1), dtype=bool)
+    got = miss_figures(_run(many))["missed_ticks"]
+    assert len(got) == MISSED_TICKS and got[0] == [0, 1] and got[-1] == [MISSED_TICKS - 1, 1]
