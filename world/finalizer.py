@@ -34,14 +34,15 @@ from rd2oc_swarm.priority import lower_priority
 FINALIZER_NICE = 19
 
 
-def _preload() -> None:
-    """Import what :func:`rd2oc_swarm.runlog.finalize` needs."""
+def _preload(figure: bool) -> None:
+    """Import what :func:`rd2oc_swarm.runlog.finalize` needs (matplotlib only for the figure)."""
     import ot  # noqa: F401 -- the exact transport of the W2 metric
 
     from rd2oc_swarm import plot, runlog, sim  # noqa: F401
     from rd2oc_swarm.coverage import metrics  # noqa: F401
 
-    plot._pyplot()
+    if figure:
+        plot._pyplot()
 
 
 def _read_all(fd: int) -> bytes:
@@ -60,7 +61,7 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     # world's session would only rank it against the world: it would take the world's share when the world waits).
     lower_priority(FINALIZER_NICE, new_session=True)
     try:
-        _preload()
+        _preload(figure)
     except Exception:  # noqa: BLE001 -- the world then writes the files itself
         traceback.print_exc()
         return 1

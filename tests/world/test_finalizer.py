@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 
 import pytest
 
@@ -98,3 +100,15 @@ def test_the_finalizer_yields_to_everything_in_a_session_of_its_own(tmp_path):
     finally:
         fin.close()
     assert _child_gone(fin.pid)
+
+
+@pytest.mark.parametrize("figure", [False, True])
+def test_the_preload_imports_matplotlib_only_for_the_figure(figure):
+    code = (
+        "import sys\n"
+        "from world.finalizer import _preload\n"
+        f"_preload({figure})\n"
+        "print('ot' in sys.modules, 'matplotlib' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ["True", str(figure)]
