@@ -31,28 +31,21 @@ that does not validate (the same rules as :meth:`LedgerDelta.from_wire`).
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
+from .._clib import load
 from ..errors import ProtocolError
 from .ledger import MAX_ID, MAX_SAMPLES, MAX_VERSION, MAX_WIRE_AGENTS, AgentDelta, LedgerDelta
 from .ledger import wire_array as _wire_array
 
 
-
 def _load_check() -> ctypes._CFuncPtr:
     """The C function ``rd2oc_inbox_check`` of the extension module ``_inbox_check`` (see ``_inbox_check.c``)."""
-    spec = importlib.util.find_spec("rd2oc_swarm.coverage._inbox_check")
-    if spec is None or spec.origin is None:
-        raise ImportError(
-            "rd2oc_swarm.coverage._inbox_check (the compiled inbox check) is missing: "
-            "build it with `python setup.py build_ext --inplace` or reinstall the package"
-        )
-    fn = ctypes.CDLL(spec.origin).rd2oc_inbox_check
+    fn = load("rd2oc_swarm.coverage._inbox_check", "the compiled inbox check").rd2oc_inbox_check
     # the arrays that are views of the message's bytes go as those bytes (c_char_p), the others as int64 pointers
     i64, raw, mine = ctypes.c_int64, ctypes.c_char_p, ctypes.POINTER(ctypes.c_int64)
     fn.argtypes = [i64, i64, i64, i64, raw, i64, mine, i64, raw, i64, mine, raw, raw, mine]

@@ -12,9 +12,10 @@ broadcasts and flattens) and returns new arrays of the same leading length.
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 
 import numpy as np
+
+from .._clib import load
 
 #: Status codes of :func:`log`, as set by the C kernel.
 LOG_OK = 0
@@ -66,13 +67,7 @@ _int_at = ctypes.c_int32.from_buffer
 
 
 def _load() -> ctypes.CDLL:
-    spec = importlib.util.find_spec("rd2oc_swarm.manifolds._geodesic")
-    if spec is None or spec.origin is None:
-        raise ImportError(
-            "rd2oc_swarm.manifolds._geodesic (the compiled geodesic kernel) is missing: "
-            "build it with `python setup.py build_ext --inplace` or reinstall the package"
-        )
-    lib = ctypes.CDLL(spec.origin)
+    lib = load("rd2oc_swarm.manifolds._geodesic", "the compiled geodesic kernel")
     P, n, d, i = ctypes.POINTER(GeoParams), ctypes.c_int64, _PD, _PI
     signatures = {
         "rd2oc_geo_steps": ([P, ctypes.c_double], ctypes.c_int64),
