@@ -374,6 +374,9 @@ class AgentStarter:
     def failure(self) -> str:
         """Why the starter is not ready or not usable, in words (for an error line)."""
         rc = self.proc.poll()
+        if rc is None and self.gone:  # its answers closed: it is exiting, give its exit status a moment
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                rc = self.proc.wait(timeout=2.0)
         if rc is not None:
             return f"(pid {self.pid}) exited: {exit_text(rc)}"
         if self._broken is not None:

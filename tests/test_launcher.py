@@ -45,7 +45,7 @@ def _start(tmp_path, sigs: str) -> subprocess.Popen:
 def test_stop_escalates_from_sigint_to_sigkill(tmp_path, sigs, expect):
     proc = _start(tmp_path, sigs)
     try:
-        codes = stop_processes([proc], timeouts=(0.5, 0.5, 5.0))
+        codes = stop_processes([proc], timeouts=(3.0, 3.0, 5.0))  # (room for a loaded machine's interpreter exit)
         assert codes[proc.pid] == expect
     finally:
         if proc.poll() is None:

@@ -834,7 +834,9 @@ def _parser() -> argparse.ArgumentParser:
     add("--samples", type=int, default=None, metavar="N", help="override the scenario's target samples")
     add("--lockstep-agents", type=int, default=16, metavar="N", help="agents of the lockstep run (default 16)")
     add("--lockstep-steps", type=int, default=200, metavar="K", help="ticks of the lockstep run (default 200)")
-    add("--repeat", type=int, default=1, metavar="N", help="lockstep and simulate runs each (default 1)")
+    add("--repeat", type=int, default=3, metavar="N",
+        help="lockstep and simulate runs each, interleaved; the ratio is of their medians (default 3: "
+             "one pair moves by +-20 %% on a shared machine)")
     add("--realtime-agents", type=int, default=32, metavar="N", help="agents of the realtime run (default 32)")
     add("--realtime-steps", type=int, default=150, metavar="K", help="ticks of the realtime run (default 150)")
     add("--skip-lockstep", action="store_true", help="no lockstep/simulate runs")

@@ -75,7 +75,7 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
     runs = tmp_path / "runs"
     cmd = [sys.executable, "-m", "rd2oc_swarm.bench.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps",
            str(STEPS), "--realtime-agents", str(AGENTS), "--realtime-steps", str(STEPS), "--samples", "120",
-           "--interval", "0.2", "--keep", str(runs), "--json"]  # fmt: skip
+           "--interval", "0.2", "--repeat", "1", "--keep", str(runs), "--json"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env=child_env())
     try:
