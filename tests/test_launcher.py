@@ -22,7 +22,9 @@ from rd2oc_swarm.launcher import (
     stop_processes,
 )
 
-IGNORE = "import signal, sys, time; [signal.signal(s, signal.SIG_IGN) for s in ({sigs})]; print('up', flush=True); time.sleep(60)"
+# SIGINT's default handler first: a test run started in the background (SIGINT ignored, and inherited) must not change it
+IGNORE = ("import signal, sys, time; signal.signal(signal.SIGINT, signal.default_int_handler); "
+          "[signal.signal(s, signal.SIG_IGN) for s in ({sigs})]; print('up', flush=True); time.sleep(60)")
 
 
 def _start(tmp_path, sigs: str) -> subprocess.Popen:
@@ -45,7 +47,7 @@ def _start(tmp_path, sigs: str) -> subprocess.Popen:
 def test_stop_escalates_from_sigint_to_sigkill(tmp_path, sigs, expect):
     proc = _start(tmp_path, sigs)
     try:
-        codes = stop_processes([proc], timeouts=(3.0, 3.0, 5.0))  # (room for a loaded machine's interpreter exit)
+        codes = stop_processes([proc], timeouts=(0.5, 0.5, 5.0))
         assert codes[proc.pid] == expect
     finally:
         if proc.poll() is None:
