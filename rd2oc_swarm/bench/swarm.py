@@ -130,11 +130,15 @@ def read_threads(pid: int) -> dict[str, float] | None:
     return out
 
 
-def machine_cpu() -> tuple[float, float]:
-    """``(busy, total)`` CPU seconds of the whole machine since boot (``/proc/stat``)."""
+def machine_cpu() -> tuple[float, float, float]:
+    """``(busy, total, steal)`` CPU seconds of the whole machine since boot (``/proc/stat``).
+
+    ``steal`` is the time a virtual machine's CPUs were ready but its host ran
+    something else; it is part of ``busy``.
+    """
     fields = [float(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:9]]
     total = sum(fields)
-    return (total - fields[3] - fields[4]) / _CLK_TCK, total / _CLK_TCK
+    return (total - fields[3] - fields[4]) / _CLK_TCK, total / _CLK_TCK, fields[7] / _CLK_TCK
 
 
 class ProcSampler:
@@ -156,7 +160,7 @@ class ProcSampler:
         self.series: dict[int, list[tuple[float, dict[str, float]]]] = {}
         self.threads: dict[int, list[tuple[float, dict[str, float]]]] = {}
         self.pss: dict[int, float] = {}
-        self.machine: list[tuple[float, float, float]] = []
+        self.machine: list[tuple[float, float, float, float]] = []
         self._lock = threading.Lock()
         self._sampling = threading.Lock()  # one sample at a time: the thread's, or a caller's (sample_now)
         self._rounds = itertools.count()
@@ -205,8 +209,7 @@ class ProcSampler:
                 threads = read_threads(pid)
                 if threads is not None:
                     self.threads.setdefault(pid, []).append((now, threads))
-        busy, total = machine_cpu()
-        self.machine.append((now, busy, total))
+        self.machine.append((now, *machine_cpu()))
 
     def _run(self) -> None:
         for round_no in self._rounds:
@@ -231,14 +234,13 @@ class ProcSampler:
         first, last = inside[0][1], inside[-1][1]
         return {name: cpu - first.get(name, 0.0) for name, cpu in last.items()}
 
-    def machine_between(self, t0: float, t1: float) -> tuple[float, float]:
-        """``(busy, total)`` CPU seconds of the machine in ``[t0, t1]``."""
+    def machine_between(self, t0: float, t1: float) -> tuple[float, float, float]:
+        """``(busy, total, steal)`` CPU seconds of the machine in ``[t0, t1]`` (see :func:`machine_cpu`)."""
         if len(self.machine) < 2:
-            return 0.0, 0.0
+            return 0.0, 0.0, 0.0
         m = np.array(self.machine)
-        busy = np.interp(t1, m[:, 0], m[:, 1]) - np.interp(t0, m[:, 0], m[:, 1])
-        total = np.interp(t1, m[:, 0], m[:, 2]) - np.interp(t0, m[:, 0], m[:, 2])
-        return float(busy), float(total)
+        busy, total, steal = (float(np.interp(t1, m[:, 0], m[:, k]) - np.interp(t0, m[:, 0], m[:, k])) for k in (1, 2, 3))
+        return busy, total, steal
 
     def memory(self, pid: int) -> dict[str, float] | None:
         """Peak VmRSS, last VmHWM, RssAnon and RssFile at the peak, peak PSS, in MB; None if never sampled."""
@@ -577,7 +579,7 @@ def cpu_figures(run: dict[str, Any]) -> dict[str, Any]:
         per_role[role] = per_role.get(role, 0.0) + c
         if role == "agent":
             agent_cpu.append(c)
-    busy, total = sampler.machine_between(w0, w1)
+    busy, total, steal = sampler.machine_between(w0, w1)
     ticks = int(run["metrics"].get("ticks", len(run["journal_walls"])))
     ours = sum(per_role.values())
     threads: dict[str, dict[str, float]] = {}
@@ -601,6 +603,8 @@ def cpu_figures(run: dict[str, Any]) -> dict[str, Any]:
         "launcher_s": per_role.get("launcher", 0.0),
         "swarm_cores_used": ours / span,
         "machine_busy_pct": 100.0 * busy / total if total > 0 else None,
+        # CPU time the virtual machine's host took (part of busy): a run with much of it says little
+        "steal_pct": 100.0 * steal / total if total > 0 else None,
         "others_cores_used": max(busy - ours, 0.0) / span if total > 0 else None,
         "world_cpu_seconds_metric": run["metrics"].get("world_cpu_seconds"),
         "thread_share_pct": thread_share,
@@ -779,7 +783,7 @@ def _launch_lines(s: dict[str, Any]) -> list[str]:
         f"({c['world_ms_per_tick']:.1f} ms/tick), agents {c['agents_s']:.1f} s ({_f(c['agent_ms_per_tick'], '.1f')} "
         f"ms/tick each), router {c['router_s']:.1f} s, launcher {c['launcher_s']:.1f} s",
         f"  cores used: swarm {c['swarm_cores_used']:.2f}, everything else {_f(c['others_cores_used'])} of "
-        f"{c['cores']}; machine busy {_f(c['machine_busy_pct'], '.0f')} %",
+        f"{c['cores']}; machine busy {_f(c['machine_busy_pct'], '.0f')} % (steal {_f(c['steal_pct'], '.1f')} %)",
         *(f"  {role} CPU by thread: " + ", ".join(f"{name} {pct:.0f} %" for name, pct in share.items())
           for role, share in c["thread_share_pct"].items()),
         *_memory_lines(s["memory"]),
@@ -792,7 +796,8 @@ def _launch_lines(s: dict[str, Any]) -> list[str]:
 def format_table(result: dict[str, Any]) -> str:
     """The figures as text, one section per benchmark."""
     h = result["host"]
-    lines = [f"host: {h['cpus']} CPUs, load average before {h['loadavg_before']}, after {h.get('loadavg_after')}; "
+    lines = [f"host: {h['cpus']} CPUs, load average before {h['loadavg_before']}, after {h.get('loadavg_after')}, "
+             f"steal {_f(h.get('steal_pct'), '.1f')} % of the CPU time while it ran; "
              f"this benchmark's own CPU {_f(h.get('bench_cpu_s'), '.1f')} s; agents' nice +{h.get('agent_nice')}"]
     lo = result.get("lockstep")
     if lo:
@@ -879,6 +884,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     nice = AGENT_NICE if args.agent_nice is None else args.agent_nice
     result: dict[str, Any] = {"host": {"cpus": os.cpu_count(), "loadavg_before": load, "agent_nice": nice}}
+    _, total0, steal0 = machine_cpu()
     with contextlib.ExitStack() as stack:
         if args.keep:
             base = Path(args.keep)
@@ -895,6 +901,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
     result["host"]["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     result["host"]["bench_cpu_s"] = time.process_time()
+    _, total1, steal1 = machine_cpu()
+    result["host"]["steal_pct"] = 100.0 * (steal1 - steal0) / (total1 - total0) if total1 > total0 else None
     print(json.dumps(result) if args.json else format_table(result), flush=True)
     return 0
 

@@ -31,6 +31,7 @@ that does not validate (the same rules as :meth:`LedgerDelta.from_wire`).
 from __future__ import annotations
 
 import ctypes
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -54,6 +55,8 @@ def _load_check() -> ctypes._CFuncPtr:
 
 
 _c_check = _load_check()
+#: Check with the C function: it reads the message's little-endian bytes as they are, so only on such hosts.
+FAST_CHECK = sys.byteorder == "little"
 _int64_at = ctypes.c_int64.from_buffer
 _KEYS = frozenset({"n", "senders", "held", "parts", "idx", "val", "stamp"})
 _I8 = ("<i8",)
@@ -282,11 +285,14 @@ def decode_inbox(obj: object, n_samples: int, max_senders: int) -> Inbox:
 def _from_wire(obj: object, n_samples: int, max_senders: int) -> Inbox:
     n, senders, held, parts, idx, val, stamp = _structure(obj, n_samples, max_senders)
     assert isinstance(obj, dict)  # _structure checked it (and that each "data" is bytes of the right length)
-    ptrs = _check_fast(n, obj["senders"]["data"], held, obj["parts"]["data"], idx, obj["val"]["data"], obj["stamp"]["data"],
-                       senders.shape[1], parts.shape[1])
-    if ptrs is None:
-        _check_values(n, senders, held, parts, idx, val, stamp)  # names what is wrong
-        raise ProtocolError("inbox: a value rule fails (the fast check and the reference disagree)")
+    if FAST_CHECK:
+        ptrs = _check_fast(n, obj["senders"]["data"], held, obj["parts"]["data"], idx, obj["val"]["data"],
+                           obj["stamp"]["data"], senders.shape[1], parts.shape[1])
+        if ptrs is None:
+            _check_values(n, senders, held, parts, idx, val, stamp)  # names what is wrong
+            raise ProtocolError("inbox: a value rule fails (the fast check and the reference disagree)")
+    else:
+        ptrs = _check_values(n, senders, held, parts, idx, val, stamp)
     held_ptr, part_ptr = ptrs
     for arr in (idx, val, stamp):
         arr.flags.writeable = False

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rd2oc_swarm.bench.swarm import MISSED_TICKS, miss_figures
+from rd2oc_swarm.bench.swarm import MISSED_TICKS, machine_cpu, miss_figures
 
 
 def _run(misses: np.ndarray) -> dict:
@@ -28,3 +28,8 @@ def test_missed_ticks_are_capped_and_empty_without_misses():
     many = np.ones((MISSED_TICKS + 10, 1), dtype=bool)
     got = miss_figures(_run(many))["missed_ticks"]
     assert len(got) == MISSED_TICKS and got[0] == [0, 1] and got[-1] == [MISSED_TICKS - 1, 1]
+
+
+def test_machine_cpu_counts_steal_inside_busy_inside_total():
+    busy, total, steal = machine_cpu()
+    assert 0.0 <= steal <= busy <= total and total > 0.0

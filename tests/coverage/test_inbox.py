@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import rd2oc_swarm.coverage.inbox as inbox_module
 from rd2oc_swarm.coverage.inbox import _check_fast, _check_values, _structure, decode_inbox, inbox_from_wire, inbox_to_wire
 from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
 from rd2oc_swarm.errors import ProtocolError
@@ -208,6 +209,29 @@ def test_each_rule_is_kept_by_both_checks(key, row, col, value, message):
                        obj["stamp"]["data"], senders.shape[1], parts.shape[1]) is None
     with pytest.raises(ProtocolError, match=message):
         decode_inbox(obj, N, 64)
+
+
+@SETTINGS
+@given(h=heard())
+def test_the_reference_rules_alone_decode_the_same_inbox(h, monkeypatch_module):
+    """Where the C check is not used (a big-endian host), the numpy rules give the same Inbox."""
+    senders, deltas = h
+    obj = through_msgpack(inbox_to_wire(senders, deltas, N))
+    fast = decode_inbox(copy.deepcopy(obj), N, 64)
+    monkeypatch_module.setattr(inbox_module, "FAST_CHECK", False)
+    try:
+        slow = decode_inbox(obj, N, 64)
+    finally:
+        monkeypatch_module.undo()
+    for name in ("senders", "held", "held_ptr", "parts", "part_ptr", "indices", "values", "stamps"):
+        a, b = getattr(fast, name), getattr(slow, name)
+        assert a.dtype == b.dtype and a.tolist() == b.tolist(), name
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    with pytest.MonkeyPatch.context() as mp:
+        yield mp
 
 
 def test_a_rejected_value_is_named_by_the_reference_rules():

@@ -57,6 +57,7 @@ def _check_launch(s: dict, agents: int, steps: int) -> None:
     assert 0.0 <= p["within_dt_pct"] <= 100.0 and p["state_kb_mean"] > 0 and p["control_kb_mean"] > 0
     c = s["cpu"]
     assert c["window_s"] > 0 and c["world_s"] >= 0 and c["agents_s"] >= 0 and c["swarm_cores_used"] >= 0
+    assert 0.0 <= c["steal_pct"] <= c["machine_busy_pct"] <= 100.0
     mem = s["memory"]
     assert mem["agents"]["sampled"] == agents
     rss = mem["agents"]["rss_mb"]
@@ -101,6 +102,7 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
         assert diff <= 1e-9
     _check_launch(lo["last_launch"], AGENTS, STEPS)
 
+    assert 0.0 <= result["host"]["steal_pct"] <= 100.0
     rt = result["realtime"]
     assert (rt["agents"], rt["steps"]) == (AGENTS, STEPS)
     assert rt["dt"] == named_scenario("paper").dt
