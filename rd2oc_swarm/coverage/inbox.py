@@ -4,7 +4,7 @@ A state message relays the deltas of every agent in range. Sent one map per
 delta (:meth:`LedgerDelta.to_wire`), a receiver in a crowd of ``n`` decodes
 and validates ``n`` small maps every tick, and the Python work per map, not
 the bytes, bounds the swarm. Here the deltas of one inbox travel as six
-arrays instead, validated in a few vectorized steps whatever their number::
+arrays instead, validated in one call whatever their number::
 
     {"n": n_samples,
      "senders": <i8, shape [3, m]>,   # rows: sender id, held pairs, agent entries
@@ -26,6 +26,10 @@ sender's held pairs and parts, and the sample indices of a part.
 :func:`inbox_from_wire` treats its input as untrusted and raises
 :class:`~rd2oc_swarm.errors.ProtocolError`, and nothing else, for anything
 that does not validate (the same rules as :meth:`LedgerDelta.from_wire`).
+After the structure (keys, dtypes, shapes, lengths) the value rules run in
+one pass of C (``_inbox_check.c``, :func:`_check_fast`); the numpy rules of
+:func:`_check_values` are their reference: they name the first value that
+fails when the C pass says no, and do the whole check on big-endian hosts.
 """
 
 from __future__ import annotations
