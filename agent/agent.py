@@ -65,6 +65,7 @@ from rd2oc_swarm.argtypes import niceness
 from rd2oc_swarm.control.rd2oc import AgentController
 from rd2oc_swarm.coverage.inbox import Inbox
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
+from rd2oc_swarm.events import EventQueue
 from rd2oc_swarm.launcher import NO_SHM, quiet_gc
 from rd2oc_swarm.priority import lower_priority
 from rd2oc_swarm.scenario import parse_scenario
@@ -199,20 +200,20 @@ class AgentProcess:
         self.conf = conf
         self.setup_timeout = setup_timeout
         self.world_timeout = world_timeout
-        # a SimpleQueue (C): a Queue's Python-level locking cost about as much as the rest of the hand-over
-        self.events: queue.SimpleQueue = queue.SimpleQueue()
-        self.dropped = 0
+        self.events = EventQueue()
         self.stop_signal: int | None = None
         self._logged_rejects = 0
 
     def log(self, text: str) -> None:
         print(f"rd2oc-agent[{self.swarm}/{self.agent_id}]: {text}", file=sys.stderr, flush=True)
 
+    @property
+    def dropped(self) -> int:
+        """Events dropped because :data:`STATE_QUEUE` were queued already."""
+        return self.events.dropped
+
     def _put(self, event: tuple) -> None:
-        if self.events.qsize() >= STATE_QUEUE:
-            self.dropped += 1
-        else:
-            self.events.put(event)
+        self.events.put(event, STATE_QUEUE)
 
     def query_setup(self, session: Any, deadline: float) -> protocol.SetupMsg | None:
         """Ask the world for this agent's setup until it answers or ``deadline`` (monotonic) passes.

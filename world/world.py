@@ -57,7 +57,6 @@ import queue
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -68,6 +67,7 @@ import numpy as np
 
 from rd2oc_swarm import auth, bus, keys, protocol
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
+from rd2oc_swarm.events import EventQueue
 from rd2oc_swarm.launcher import (
     AGENT_NICE,
     NO_SHM,
@@ -97,18 +97,6 @@ LEAVE_GRACE = 0.2
 CHILD_GRACE = 3.0
 
 PHASES = ("waiting", "running", "finishing", "finished")
-
-
-class _Counter:
-    """A thread-safe counter (callbacks count dropped events)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self.value = 0
-
-    def add(self, k: int = 1) -> None:
-        with self._lock:
-            self.value += k
 
 
 class World:
@@ -191,8 +179,7 @@ class World:
         self.steps = scenario.steps
         self.n = self.core.n
         self.n_samples = int(self.core.samples.shape[0])
-        self.events: queue.SimpleQueue = queue.SimpleQueue()  # C: cheaper hand-over than a Queue
-        self.dropped = _Counter()
+        self.events = EventQueue()
         self.rejected = 0
         self.late = 0
         self.overruns = 0
@@ -228,15 +215,11 @@ class World:
 
     @property
     def rejected_messages(self) -> int:
-        return self.rejected + self.dropped.value
+        return self.rejected + self.events.dropped
 
     # ================================================================ callbacks (zenoh threads)
     def _put(self, event: tuple) -> None:
-        # (callbacks of several subscribers may both pass the check: the bound holds to within their number)
-        if self.events.qsize() >= EVENT_QUEUE:
-            self.dropped.add()
-        else:
-            self.events.put(event)
+        self.events.put(event, EVENT_QUEUE)
 
     def _on_control(self, sample: Any) -> None:
         self._put(("control", str(sample.key_expr), sample.payload.to_bytes()))
