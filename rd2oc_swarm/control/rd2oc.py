@@ -52,9 +52,14 @@ list runs out), with a bound ``rest`` on the score of every candidate not
 listed. They are visited in list order; each batch costs one
 ``manifold.log(..., strict=False)`` call (``dist = |Log|``, and Stage A needs
 the Logs anyway); a visited candidate is final once its score is below the
-key of every unvisited listed one and below ``rest``. The result is the
-exact ranking's selection, ties broken by sample index. Weights only
-decrease, which the reuse below relies on.
+key of every unvisited listed one and below ``rest``. Once the budget is
+covered, the candidates whose key is still below the cut are visited
+``CUT_BLOCK`` at first and twice as many each batch after, not all at once: a
+far one scores its key, which lowers the cut to it (late in a mission, near
+samples with long geodesics behind a ring of far ones made single Stage B
+calls of over a hundred failing Logs). The result is the exact ranking's
+selection, ties broken by sample index. Weights only decrease, which the
+reuse below relies on.
 
 What :class:`AgentController` reuses (the cost changes, never the selection):
 
@@ -179,6 +184,8 @@ SURE_RTOL = 1e-6
 GAP_FACTOR = 1.0 / 12.0
 #: Extra candidates evaluated beyond those the mass budget needs, per batch.
 MARGIN = 2
+#: Candidates that may still rank before the cut are visited this many at first, twice as many each batch after.
+CUT_BLOCK = 4
 #: Stage B's first Log call also takes Stage A's likely candidates, and this many more.
 PREDICT_MARGIN = 2
 #: Stage B lists again the candidates it listed at the previous point if they are at most this many.
@@ -590,6 +597,7 @@ def _select(
     cum: list[float] = []
     p = 0  # o_l[:p] are visited
     mass_chunk = 0
+    cut_chunk = 0
     count = 0
     n_exact = 0
     while True:
@@ -606,10 +614,13 @@ def _select(
             s_star = vis[count - 1][0]
             if s_star < t or t == math.inf:
                 break
-            # Unvisited candidates with key <= s_star may still rank before the cut.
+            # Unvisited candidates with key <= s_star may still rank before the cut: the first
+            # CUT_BLOCK of them, twice as many each batch after (a far one scores its key, and
+            # lowers s_star to it: one batch of all of them would mostly be wasted Logs).
             if not full and rest <= s_star:
                 rest, full = extend(p, EXPAND_FACTOR * max(n_listed, FIRST_BLOCK))
-            end = max(bisect.bisect_right(k_l, s_star, p), p + 1)
+            cut_chunk = 2 * cut_chunk if cut_chunk else CUT_BLOCK
+            end = min(max(bisect.bisect_right(k_l, s_star, p), p + 1), p + cut_chunk)
         else:
             if t == math.inf:
                 count = len(vis)

@@ -224,6 +224,40 @@ def test_far_samples_on_the_ellipsoid_do_not_raise_and_use_the_chord():
     assert_same_selection((idx, taken), reference_selection(m, x, samples, beta, 0.4, False), 0.4)
 
 
+def test_far_samples_below_the_cut_are_visited_a_few_at_a_time(monkeypatch):
+    """Near samples whose geodesics are much longer than their chords, then many far samples
+    (no Log) with chords between: the first far one visited scores its chord and ends the
+    search, so the far ones are not all shot at (each failing Log is the kernel's costliest
+    case). The selection is the brute-force one either way; the count is of Log rows."""
+    m = Ellipsoid(3.0, 2.0, 1.5)
+    x = np.array([3.0, 0.0, 0.0])
+    pool = m.random_uniform(20000, np.random.default_rng(0))
+    eta = m.log(np.broadcast_to(x, pool.shape), pool, check=False, strict=False)
+    chord = np.linalg.norm(pool - x, axis=1)
+    dist = np.linalg.norm(eta, axis=1)  # NaN where far
+    has_log = ~np.isnan(dist)
+    near = np.flatnonzero(has_log & (chord > 2.8) & (chord < 2.9) & (dist > 3.05))[:12]
+    far = np.flatnonzero(~has_log & (chord > chord[near].max()) & (chord < dist[near].min()))[:200]
+    assert near.size == 12 and far.size == 200
+    samples = pool[np.concatenate([near, far])]
+    beta = np.full(samples.shape[0], 1.0 / samples.shape[0])
+    alpha = 0.5 / samples.shape[0]
+    rows = []
+    log = m.log
+
+    def counting_log(a, b, **kw):
+        rows.append(len(b))
+        return log(a, b, **kw)
+
+    monkeypatch.setattr(m, "log", counting_log)
+    for weighted, select in ((True, select_local_mass), (False, stage_b)):
+        rows.clear()
+        got = select(m, x, samples, beta, alpha)
+        assert_same_selection(got, reference_selection(m, x, samples, beta, alpha, weighted), alpha)
+        assert got[0].tolist() == [near.size + int(np.argmin(chord[far]))]
+        assert sum(rows) <= near.size + 2 * rd2oc.CUT_BLOCK, rows
+
+
 def test_in_radius_logs_are_exact_on_the_ellipsoid():
     m = Ellipsoid(3.0, 2.0, 1.0)
     rng = np.random.default_rng(11)
