@@ -10,7 +10,12 @@ end):
    interleaved, ``--repeat`` times each: wall times of the whole commands
    and their ratio (goal at most 1.5), the world's tick-loop time from the
    run journal (so the start-up cost shows separately), and the largest
-   position difference between the two runs' ``trajectory.npz``.
+   position difference between the two runs' ``trajectory.npz``. No probe
+   watches these launches (below): an observer's zenoh session and callbacks
+   would share the two cores with the swarm whose wall time is measured
+   (6 launches each, alternating: median wall 8.74 s with a probe, 8.59 s
+   without; tick loops 4.80 and 4.60 s). Their CPU figures are over the tick
+   loop as the journal times it, from the launcher's ready line.
 2. **Real time.** ``launch --realtime`` (default 32 agents, 150 ticks at the
    scenario's ``dt``): missed agent-ticks (``misses`` over the agent-ticks
    that expected a control), ticks with any miss, late controls, overruns;
@@ -516,9 +521,10 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
     with np.load(run_dir / "trajectory.npz") as npz:
         positions, present, misses = npz["positions"], npz["present"], npz["misses"]
     probe_figs = tick_probe.figures(0, agents - 1, float(metrics["dt"])) if tick_probe is not None else None
-    w0, w1 = t_ready, t_exit
+    loop_s = float(journal.end["wall"]) if journal.end else walls[-1]
+    w0, w1, how = t_ready, min(t_ready + loop_s, t_exit), "ready line + journal's loop"
     if probe_figs and probe_figs["first_tick_at"] is not None and probe_figs["last_control_at"] is not None:
-        w0, w1 = probe_figs["first_tick_at"], probe_figs["last_control_at"]
+        w0, w1, how = probe_figs["first_tick_at"], probe_figs["last_control_at"], "probe"
     return {
         "command": cmd,
         "wall_s": t_exit - t0,
@@ -527,13 +533,13 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
         "pids": pids,
         "metrics": metrics,
         "journal_walls": walls,
-        "loop_s": float(journal.end["wall"]) if journal.end else walls[-1],
+        "loop_s": loop_s,
         "positions": positions,
         "present": present,
         "misses": misses,
         "sampler": sampler,
         "probe": probe_figs,
-        "window": (w0, w1, "probe" if probe_figs and w0 != t_ready else "ready-to-exit"),
+        "window": (w0, w1, how),
         "leftover": leftover,
     }
 
@@ -674,8 +680,7 @@ def lockstep_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
                 got[what] = run_simulate(sc, base / f"simulate-{r}", args.timeout)
             else:
                 got[what] = run_launch("lockstep", sc, args.lockstep_agents, base / f"lockstep-{r}", args.timeout,
-                                       args.tick_timeout, args.ready_timeout, args.interval, not args.no_probe,
-                                       _launch_extra(args))
+                                       args.tick_timeout, args.ready_timeout, args.interval, False, _launch_extra(args))
         a, b = got["launch"]["positions"], got["simulate"]["positions"]
         diffs.append(float(np.abs(a - b).max()) if a.shape == b.shape else None)
         sims.append(got["simulate"])
@@ -852,7 +857,8 @@ def _parser() -> argparse.ArgumentParser:
     add("--agent-nice", type=niceness, default=None, metavar="N", help="launch --agent-nice (default: launch's)")
     add("--timeout", type=float, default=900.0, metavar="S", help="seconds each command may run (default 900)")
     add("--interval", type=float, default=0.5, metavar="S", help="seconds between /proc samples (default 0.5)")
-    add("--no-probe", action="store_true", help="no zenoh probe (no latency figures)")
+    add("--no-probe", action="store_true", help="no zenoh probe in the realtime run (no latency figures; the lockstep "
+        "launches never have one)")
     add("--keep", metavar="DIR", default=None, help="keep the run folders under DIR (must not exist or be empty)")
     add("--json", action="store_true", help="one JSON line instead of the table")
     return p

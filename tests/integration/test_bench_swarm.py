@@ -41,7 +41,7 @@ def _run_pids(root: Path) -> dict[int, tuple[str, ...]]:
     return out
 
 
-def _check_launch(s: dict, agents: int, steps: int) -> None:
+def _check_launch(s: dict, agents: int, steps: int, probed: bool) -> None:
     assert 0 < s["ready_s"] < s["wall_s"]
     assert 0 < s["ticks"]["loop_s"] < s["wall_s"]
     assert s["ticks"]["ticks"] == s["ticks"]["tick_ms"]["n"] == steps + 1
@@ -51,11 +51,17 @@ def _check_launch(s: dict, agents: int, steps: int) -> None:
     assert sum(n for _, n in m["missed_ticks"]) == m["misses"]  # (a short run: fewer ticks with misses than listed)
     assert m["complete"] is True and m["rejected_messages"] == 0
     p = s["probe"]
-    lat = p["latency_ms"]
-    assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
-    assert 0 < p["controls_seen"] <= m["agent_ticks_with_final"]
-    assert 0.0 <= p["within_dt_pct"] <= 100.0 and p["state_kb_mean"] > 0 and p["control_kb_mean"] > 0
     c = s["cpu"]
+    if probed:
+        lat = p["latency_ms"]
+        assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
+        assert 0 < p["controls_seen"] <= m["agent_ticks_with_final"]
+        assert 0.0 <= p["within_dt_pct"] <= 100.0 and p["state_kb_mean"] > 0 and p["control_kb_mean"] > 0
+        assert c["window"] == "probe"
+    else:  # the timed lockstep launches: no observer sharing the cores; the CPU window from the journal
+        assert p is None
+        assert c["window"] == "ready line + journal's loop"
+        assert c["window_s"] <= s["ticks"]["loop_s"] * (1 + 1e-9)
     assert c["window_s"] > 0 and c["world_s"] >= 0 and c["agents_s"] >= 0 and c["swarm_cores_used"] >= 0
     assert 0.0 <= c["steal_pct"] <= c["machine_busy_pct"] <= 100.0
     mem = s["memory"]
@@ -100,14 +106,14 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
     assert diff is not None and diff >= 0  # None: the two runs' trajectories had different shapes
     if lo["launch_misses"] == [0]:
         assert diff <= 1e-9
-    _check_launch(lo["last_launch"], AGENTS, STEPS)
+    _check_launch(lo["last_launch"], AGENTS, STEPS, probed=False)
 
     assert 0.0 <= result["host"]["steal_pct"] <= 100.0
     rt = result["realtime"]
     assert (rt["agents"], rt["steps"]) == (AGENTS, STEPS)
     assert rt["dt"] == named_scenario("paper").dt
     assert rt["goal_met"] == (rt["misses"]["missed_pct"] < rt["goal_missed_pct"])
-    _check_launch(rt, AGENTS, STEPS)
+    _check_launch(rt, AGENTS, STEPS, probed=True)
 
 
 @pytest.mark.parametrize(
