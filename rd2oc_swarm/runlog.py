@@ -29,12 +29,15 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import msgpack
 import numpy as np
 
 from .errors import ConfigError
+
+if TYPE_CHECKING:
+    from .coverage.metrics import GroundCost
 
 JOURNAL = "ticks.msgpack"
 #: Version of the journal's record layout.
@@ -268,7 +271,8 @@ def assemble(journal: Journal) -> dict[str, np.ndarray]:
     }
 
 
-def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict[str, Any] | None = None,
+                    ground: GroundCost | None = None) -> dict[str, Any]:
     """The figures of ``metrics.json`` for a swarm run.
 
     The same keys and computations as :func:`rd2oc_swarm.sim.run_metrics`
@@ -276,7 +280,7 @@ def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict
     position when nobody joined late or left), plus the swarm's own: ``swarm``,
     ``mode``, ``ticks`` (ticks recorded), ``complete`` (the run reached its
     last tick), ``misses``, ``ids``, and whatever ``extra`` holds (the world
-    adds ``rejected_messages``).
+    adds ``rejected_messages``). ``ground``: as for :func:`~rd2oc_swarm.sim.run_metrics`.
     """
     from .coverage.metrics import w2
     from .scenario import parse_scenario
@@ -298,13 +302,13 @@ def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict
         delta_entries=arrays["delta_entries"],
         wall_seconds=wall,
     )
-    metrics = run_metrics(result)
-    manifold = scenario.build_manifold()
+    metrics = run_metrics(result, ground=ground)
     present = arrays["present"][1:]
     if not present.all() and present.any():
+        manifold = scenario.build_manifold() if ground is None else ground.manifold
         visited = arrays["positions"][1:][present]
         weights = np.broadcast_to(arrays["alphas"], present.shape)[present]
-        metrics["w2"] = float(w2(manifold, visited, weights, arrays["samples"], arrays["beta0"]))
+        metrics["w2"] = float(w2(manifold, visited, weights, arrays["samples"], arrays["beta0"], ground=ground))
     metrics.update(
         {
             "agents": int(arrays["ids"].shape[0]),
@@ -325,12 +329,15 @@ def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict
     return metrics
 
 
-def finalize(run_dir: str | Path, extra: dict[str, Any] | None = None, figure: bool = True) -> dict[str, Any]:
+def finalize(run_dir: str | Path, extra: dict[str, Any] | None = None, figure: bool = True,
+             ground: GroundCost | None = None) -> dict[str, Any]:
     """Write ``metrics.json``, ``trajectory.npz`` and ``trajectories.png`` from the journal.
 
     Each file is written under a temporary name and renamed into place, so a
     reader never sees half a file. Works on a journal cut short (the figures
-    then describe the ticks it holds; ``complete`` is False).
+    then describe the ticks it holds; ``complete`` is False). ``ground``: the
+    W2 ground cost computed ahead for this run (see
+    :func:`~rd2oc_swarm.sim.run_metrics`; the same figures without it).
 
     Returns
     -------
@@ -342,7 +349,7 @@ def finalize(run_dir: str | Path, extra: dict[str, Any] | None = None, figure: b
     run_dir = Path(run_dir)
     journal = read_journal(run_dir)
     arrays = assemble(journal)
-    metrics = journal_metrics(journal, arrays, extra)
+    metrics = journal_metrics(journal, arrays, extra, ground=ground)
     tmp = run_dir / f".{TRAJECTORY}.tmp.npz"
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, run_dir / TRAJECTORY)

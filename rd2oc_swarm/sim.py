@@ -26,6 +26,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,6 +37,9 @@ from .coverage.targets import Target, load_target, uniform_target, wrapped_gauss
 from .errors import ConfigError
 from .manifolds.base import Manifold
 from .scenario import Scenario
+
+if TYPE_CHECKING:
+    from .coverage.metrics import GroundCost
 
 
 @dataclass
@@ -251,21 +255,39 @@ def run(scenario: Scenario, progress: Callable[[int, int], None] | None = None) 
     )
 
 
-def run_metrics(result: SimResult) -> dict:
+def run_metrics(result: SimResult, ground: GroundCost | None = None) -> dict:
     """The figures of a run, as written to ``metrics.json``.
 
     ``w2`` compares the time-averaged agent measure, every position reached
     after a move (``x_1 .. x_steps`` of every agent) weighted by that agent's
     ``alpha`` and normalized to mass 1, with the target; ``w2_static`` does
     the same for agents that never leave their starts.
+
+    Parameters
+    ----------
+    result : SimResult
+    ground : GroundCost, optional
+        The W2 ground cost, already (partly) computed for this run's manifold
+        and samples (the world's finalizer prefetches one while the ticks
+        run); the figures are the same with or without it.
+
+    Raises
+    ------
+    ValueError
+        If ``ground`` was built for another manifold or other samples.
     """
     from .coverage.metrics import w2_pair
 
     sc = result.scenario
     manifold = sc.build_manifold()
+    if ground is not None:
+        if repr(ground.manifold) != repr(manifold) or not np.array_equal(ground.samples, result.samples):
+            raise ValueError(f"ground: built for {ground.manifold!r} and {ground.n_samples} samples, "
+                             f"not for this run's {manifold!r} and {result.samples.shape[0]} samples")
+        manifold = ground.manifold
     visited = result.positions[1:].reshape(-1, manifold.ambient_dim)
     weights = np.broadcast_to(result.alphas, result.positions[1:].shape[:2]).reshape(-1)
-    w2, w2_static = w2_pair(manifold, visited, weights, result.positions[0], result.samples, result.beta0)
+    w2, w2_static = w2_pair(manifold, visited, weights, result.positions[0], result.samples, result.beta0, ground=ground)
     return {
         "scenario": sc.name,
         "description": sc.description,

@@ -6,7 +6,9 @@ code, about 1.4 s of imports here. The world forks a :class:`Finalizer`
 before it opens its zenoh session (a fork of a process that holds a session
 hangs, ``shared/notes/zenoh.md``); the child lowers its priority to nice 19,
 imports all that while the ticks run (on CPU the world and the agents leave
-idle), and waits. When the run is over the world closes the journal and
+idle), and waits, following the journal meanwhile to compute ahead most of
+the W2 metric's ground cost (:mod:`world.prefetch`, a thread under
+``SCHED_IDLE``). When the run is over the world closes the journal and
 sends the child its extra metrics; the child writes the files and answers
 with the metrics, or with the error. If the child is gone or fails, the world
 writes the files itself (:meth:`Finalizer.finish` returns None).
@@ -65,14 +67,21 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     except Exception:  # noqa: BLE001 -- the world then writes the files itself
         traceback.print_exc()
         return 1
+    from .prefetch import Prefetcher
+
+    prefetcher = Prefetcher(run_dir)
+    prefetcher.start()
     raw = _read_all(requests)
+    ground = prefetcher.ground if prefetcher.stop() and prefetcher.error is None else None
     if not raw:
         return 0
+    print(f"finalizer: W2 ground cost computed ahead for {prefetcher.bins_done} of the {prefetcher.bins_seen} bins "
+          f"visited" + (f" (ended early: {prefetcher.error})" if prefetcher.error else ""), file=sys.stderr, flush=True)
     from rd2oc_swarm.errors import Rd2ocError
     from rd2oc_swarm.runlog import finalize
 
     try:
-        metrics = finalize(run_dir, json.loads(raw), figure=figure)
+        metrics = finalize(run_dir, json.loads(raw), figure=figure, ground=ground)
         answer = {"metrics": metrics}
     except Rd2ocError as exc:
         answer = {"error": str(exc)}

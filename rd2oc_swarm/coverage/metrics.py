@@ -88,8 +88,14 @@ class GroundCost:
     Build one per (manifold, samples) and pass it to :func:`w2` to reuse the
     graph and the cached rows across calls (the module docstring says what
     is computed); :func:`w2_pair` does that for ``w2`` and ``w2_static``. It
-    holds up to two ``V x N`` float64 tables (``V`` nodes), filled row by row
-    as nodes are used.
+    holds up to three ``V x N`` float64 tables (``V`` nodes), filled row by
+    row as nodes are used.
+
+    :meth:`prefetch` computes ahead, for nodes that will be asked for, what
+    their rows need first (graph rows, and the exact distances of the pairs
+    the graph puts within ``log_radius``); the later rows come out exactly
+    as without it (a memo: each exact distance is the manifold's value for
+    its pair, whatever batch computed it), only sooner.
 
     Parameters
     ----------
@@ -148,6 +154,10 @@ class GroundCost:
         self._have_graph = np.zeros(v, dtype=bool)
         self._rows = np.empty((v, self.n_samples))
         self._have_rows = np.zeros(v, dtype=bool)
+        # Exact distances node -> sample computed ahead by prefetch() (made on first use).
+        self._memo: np.ndarray | None = None
+        self._have_memo: np.ndarray | None = None
+        self._prefetched = np.zeros(v, dtype=bool)
 
     # ------------------------------------------------------- exact pieces
     def exact_pairs(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -240,12 +250,12 @@ class GroundCost:
             out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj])
         elif self._optimistic(x, chord):
             ii, jj = np.nonzero(chord < r)
-            out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj])
+            out[ii, jj] = self._exact(x, node_ids, ii, jj)
         else:
             bound = self._graph_bound(x, node_ids)
             # d <= bound: pairs the graph puts within log_radius are within it.
             ii, jj = np.nonzero((chord < r) & (bound < r))
-            d = self.exact_pairs(x[ii], self.samples[jj])
+            d = self._exact(x, node_ids, ii, jj)
             out[ii, jj] = d
             long = np.isfinite(d) & (d >= 0.5 * r)
             if long.any():
@@ -266,6 +276,58 @@ class GroundCost:
                 f"disconnected (raise k={self.k} or the number of helpers)"
             )
         return out
+
+    def _exact(self, x: np.ndarray, node_ids: np.ndarray | None, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+        """``exact_pairs(x[ii], samples[jj])``, taken from the prefetched memo where it has the pair."""
+        if node_ids is None or self._memo is None:
+            return self.exact_pairs(x[ii], self.samples[jj])
+        nodes = node_ids[ii]
+        have = self._have_memo[nodes, jj]
+        out = self._memo[nodes, jj]
+        if not have.all():
+            miss = ~have
+            out[miss] = self.exact_pairs(x[ii[miss]], self.samples[jj[miss]])
+        return out
+
+    def prefetch(self, node_ids: object) -> int:
+        """Compute ahead what :meth:`node_distances` of these nodes will need first.
+
+        Their graph rows, and the exact distances of the pairs they make with
+        the samples that the graph puts within ``log_radius``: the pairs
+        every node's row computes first when the longest pairs fail (an
+        ellipsoid). Nothing else changes: the rows, the margin and the
+        fallbacks of later calls come out as without it. Does nothing where
+        ``log_radius`` is infinite (no graph). Safe to call from one thread
+        while no other uses this object.
+
+        Parameters
+        ----------
+        node_ids : array_like of int, shape=[R]
+            Indices into :attr:`nodes`.
+
+        Returns
+        -------
+        int
+            The nodes newly prefetched.
+        """
+        r = self._radius
+        ids = np.unique(np.asarray(node_ids, dtype=np.intp).reshape(-1))
+        if not math.isfinite(r) or ids.size == 0:
+            return 0
+        ids = ids[~self._prefetched[ids] & ~self._have_rows[ids]]
+        if ids.size == 0:
+            return 0
+        bound = self._graph_from_nodes(ids)
+        chord = cdist(self.nodes[ids], self.samples)
+        ii, jj = np.nonzero((chord < r) & (bound < r))
+        d = self.exact_pairs(self.nodes[ids[ii]], self.samples[jj])
+        if self._memo is None:
+            self._memo = np.empty((self.nodes.shape[0], self.n_samples))
+            self._have_memo = np.zeros((self.nodes.shape[0], self.n_samples), dtype=bool)
+        self._memo[ids[ii], jj] = d
+        self._have_memo[ids[ii], jj] = True
+        self._prefetched[ids] = True
+        return int(ids.size)
 
     def _optimistic(self, x: np.ndarray, chord: np.ndarray) -> bool:
         """Whether ``dist`` solves the longest-chord candidate pairs (then it likely solves all).
@@ -325,6 +387,20 @@ class GroundCost:
             raise ShapeError(f"points: expected shape (M, {self.manifold.ambient_dim}), got {x.shape}")
         return self._matrix(x, None)
 
+    def node_index(self, points: np.ndarray) -> np.ndarray:
+        """The node nearest (chord) to each point: the bins of :func:`w2_result`.
+
+        Parameters
+        ----------
+        points : ndarray, shape=[M, n]
+
+        Returns
+        -------
+        ndarray of int, shape=[M]
+        """
+        _, idx = self._tree.query(points, k=1)
+        return np.asarray(idx, dtype=np.intp).reshape(-1)
+
     def nearest_node(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The node nearest (chord) to each point, and the distance to it.
 
@@ -341,8 +417,7 @@ class GroundCost:
         nodes : ndarray of int, shape=[M]
         dist : ndarray, shape=[M]
         """
-        _, idx = self._tree.query(points, k=1)
-        idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+        idx = self.node_index(points)
         d = self.exact_pairs(points, self.nodes[idx])
         bad = np.flatnonzero(np.isnan(d))
         if bad.size:

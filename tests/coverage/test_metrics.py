@@ -287,3 +287,61 @@ def test_on_the_ellipsoid_far_pairs_fall_back_and_near_pairs_stay_exact():
     np.testing.assert_allclose(d[near], E.dist(t.samples[near[0]], t.samples[near[1]]), rtol=1e-12)
     assert w2(E, t.samples, t.weights, t.samples, t.weights, ground=g) == pytest.approx(0.0, abs=1e-9)
     assert w2_static(E, t.samples[:3], t.samples, t.weights, ground=g) > 0.5
+
+
+# ------------------------------------------------------------------ prefetch
+@pytest.mark.parametrize("kind", ["ellipsoid", "short_sphere"])
+@settings(max_examples=12, deadline=None)
+@given(seed=seeds, n_ahead=st.integers(0, 60), extra=st.integers(0, 10), batches=st.integers(1, 4))
+def test_prefetched_ground_gives_the_same_w2_bit_for_bit(kind, seed, n_ahead, extra, batches):
+    """Prefetching any bins (visited ones, unvisited ones, in any batches) changes no figure: the
+    rows, the margin and the fallbacks come out as from a fresh ground."""
+    from rd2oc_swarm.manifolds import Ellipsoid
+
+    rng = np.random.default_rng(seed)
+    make = (lambda: Ellipsoid(3.0, 2.0, 1.0)) if kind == "ellipsoid" else (lambda: ShortLogSphere(2.0, 0.4))
+    m = make()
+    q = m.random_uniform(40, rng)
+    b = random_weights(rng, 40)
+    x = m.random_uniform(150, rng)
+    starts = m.random_uniform(3, rng)
+    fresh = GroundCost(m, q, n_helpers=48, k=12)
+    want = w2_pair(m, x, 1.0, starts, q, b, ground=fresh)
+    ahead = GroundCost(m, q, n_helpers=48, k=12)
+    visited_bins = np.unique(ahead.node_index(x))
+    chosen = np.concatenate([rng.permutation(visited_bins)[:n_ahead], rng.integers(0, ahead.nodes.shape[0], extra)])
+    for part in np.array_split(chosen, batches):
+        ahead.prefetch(part)
+    assert w2_pair(m, x, 1.0, starts, q, b, ground=ahead) == want
+    assert ahead.n_fallback == fresh.n_fallback and ahead.margin == fresh.margin
+
+
+def test_prefetch_takes_the_first_exact_distances_off_the_later_rows():
+    from rd2oc_swarm.manifolds import Ellipsoid
+
+    m = Ellipsoid(3.0, 2.0, 1.0)
+    rng = np.random.default_rng(8)
+    q = m.random_uniform(40, rng)
+    nodes = np.arange(20)
+    counted = []
+
+    def count(g):
+        exact = g.exact_pairs
+
+        def counting(x, y):
+            counted.append(len(x))
+            return exact(x, y)
+
+        g.exact_pairs = counting
+        return g
+
+    fresh = count(GroundCost(m, q, n_helpers=48, k=12))
+    want = fresh.node_distances(nodes)
+    fresh_pairs = sum(counted[1:])  # after the graph's edges
+    counted.clear()
+    ahead = count(GroundCost(m, q, n_helpers=48, k=12))
+    assert ahead.prefetch(nodes) == 20 and ahead.prefetch(nodes) == 0  # each node once
+    counted.clear()
+    np.testing.assert_array_equal(ahead.node_distances(nodes), want)
+    assert sum(counted) < fresh_pairs / 2, (sum(counted), fresh_pairs)
+    assert GroundCost(Euclidean(2), np.zeros((3, 2))).prefetch([0, 1]) == 0  # no graph where every pair is exact
