@@ -158,6 +158,7 @@ class GroundCost:
         self._memo: np.ndarray | None = None
         self._have_memo: np.ndarray | None = None
         self._prefetched = np.zeros(v, dtype=bool)
+        self._ahead_margin = EXACT_MARGIN  # prefetch()'s own margin (self.margin is node_distances' alone)
 
     # ------------------------------------------------------- exact pieces
     def exact_pairs(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -263,7 +264,7 @@ class GroundCost:
                 self.margin = max(self.margin, MARGIN_FACTOR * excess)
             # The rest of the pairs that may be within log_radius: the graph's excess is at most ~margin.
             ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self.margin) * r))
-            out[ii, jj] = self.exact_pairs(x[ii], self.samples[jj])
+            out[ii, jj] = self._exact(x, node_ids, ii, jj)
         bad = np.isnan(out)
         if bad.any():
             rows = np.flatnonzero(bad.any(axis=1))
@@ -293,10 +294,12 @@ class GroundCost:
         """Compute ahead what :meth:`node_distances` of these nodes will need first.
 
         Their graph rows, and the exact distances of the pairs they make with
-        the samples that the graph puts within ``log_radius``: the pairs
-        every node's row computes first when the longest pairs fail (an
-        ellipsoid). Nothing else changes: the rows, the margin and the
-        fallbacks of later calls come out as without it. Does nothing where
+        the samples that the graph puts within ``log_radius`` (the pairs
+        every node's row computes first when the longest pairs fail: an
+        ellipsoid), then within ``(1 + m) log_radius``, ``m`` the margin the
+        prefetched rows alone give (at most the one the rows asked for later
+        give when they include these). Nothing else changes: the rows, the
+        margin and the fallbacks of later calls come out as without it. Does nothing where
         ``log_radius`` is infinite (no graph). Safe to call from one thread
         while no other uses this object.
 
@@ -321,13 +324,22 @@ class GroundCost:
         chord = cdist(self.nodes[ids], self.samples)
         ii, jj = np.nonzero((chord < r) & (bound < r))
         d = self.exact_pairs(self.nodes[ids[ii]], self.samples[jj])
+        self._remember(ids[ii], jj, d)
+        long = np.isfinite(d) & (d >= 0.5 * r)
+        if long.any():
+            excess = float(np.max(bound[ii[long], jj[long]] / d[long])) - 1.0
+            self._ahead_margin = max(self._ahead_margin, MARGIN_FACTOR * excess)
+        ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self._ahead_margin) * r))
+        self._remember(ids[ii], jj, self.exact_pairs(self.nodes[ids[ii]], self.samples[jj]))
+        self._prefetched[ids] = True
+        return int(ids.size)
+
+    def _remember(self, nodes: np.ndarray, jj: np.ndarray, d: np.ndarray) -> None:
         if self._memo is None:
             self._memo = np.empty((self.nodes.shape[0], self.n_samples))
             self._have_memo = np.zeros((self.nodes.shape[0], self.n_samples), dtype=bool)
-        self._memo[ids[ii], jj] = d
-        self._have_memo[ids[ii], jj] = True
-        self._prefetched[ids] = True
-        return int(ids.size)
+        self._memo[nodes, jj] = d
+        self._have_memo[nodes, jj] = True
 
     def _optimistic(self, x: np.ndarray, chord: np.ndarray) -> bool:
         """Whether ``dist`` solves the longest-chord candidate pairs (then it likely solves all).
