@@ -355,7 +355,8 @@ class WorldCore:
                 self.bodies[i].inbox = [(mv_ids[s], relayed[s].delta) for s in np.flatnonzero(heard[r]).tolist()
                                         if relayed[s] is not None]
             ii, jj = np.nonzero(np.triu(heard, k=1))
-            heard_pairs = np.array([[mv_ids[p], mv_ids[q]] for p, q in zip(ii, jj)], dtype=np.int64).reshape(-1, 2)
+            id_of = np.array(mv_ids, dtype=np.int64)
+            heard_pairs = np.stack([id_of[ii], id_of[jj]], axis=1)
             x_new, v_new = update(m, x[mv], v[mv], u[mv], self.dt)
             for r, a in enumerate(moving):
                 bodies[a].x = x_new[r].copy()
