@@ -305,10 +305,11 @@ def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict
     metrics = run_metrics(result, ground=ground)
     present = arrays["present"][1:]
     if not present.all() and present.any():
-        manifold = scenario.build_manifold() if ground is None else ground.manifold
+        # A ground of its own, as without a prefetched one (a ground used before may have raised its margin).
+        manifold = scenario.build_manifold()
         visited = arrays["positions"][1:][present]
         weights = np.broadcast_to(arrays["alphas"], present.shape)[present]
-        metrics["w2"] = float(w2(manifold, visited, weights, arrays["samples"], arrays["beta0"], ground=ground))
+        metrics["w2"] = float(w2(manifold, visited, weights, arrays["samples"], arrays["beta0"]))
     metrics.update(
         {
             "agents": int(arrays["ids"].shape[0]),

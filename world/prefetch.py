@@ -60,8 +60,6 @@ class Prefetcher:
     ground : GroundCost or None
         Built from the journal's header once it could be read; use it only
         after :meth:`stop` returned True.
-    source : dict or None
-        The header's scenario (``Scenario.source``) the ground was built for.
     bins_done : int
         Bins prefetched so far.
     bins_seen : int
@@ -73,7 +71,6 @@ class Prefetcher:
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = Path(run_dir)
         self.ground: Any = None
-        self.source: dict[str, Any] | None = None
         self.bins_done = 0
         self.bins_seen = 0
         self.error: str | None = None
@@ -118,7 +115,6 @@ class Prefetcher:
                     if kind == "header" and self.ground is None:
                         scenario = parse_scenario(record["scenario"], origin="journal")
                         self.ground = GroundCost(scenario.build_manifold(), unpack_array(record["samples"], "samples"))
-                        self.source = record["scenario"]
                         seen = np.zeros(self.ground.nodes.shape[0], dtype=bool)
                     elif kind == "tick" and seen is not None and int(record.get("tick", 0)) >= 1:
                         x = unpack_array(record["x"], "x")

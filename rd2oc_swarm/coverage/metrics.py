@@ -297,11 +297,11 @@ class GroundCost:
         the samples that the graph puts within ``log_radius`` (the pairs
         every node's row computes first when the longest pairs fail: an
         ellipsoid), then within ``(1 + m) log_radius``, ``m`` the margin the
-        prefetched rows alone give (at most the one the rows asked for later
-        give when they include these). Nothing else changes: the rows, the
-        margin and the fallbacks of later calls come out as without it. Does nothing where
-        ``log_radius`` is infinite (no graph). Safe to call from one thread
-        while no other uses this object.
+        prefetched rows alone give (at most the one a later call gives for
+        rows that include these). Nothing else changes: the rows, the margin
+        and the fallbacks of later calls come out as without it. Does
+        nothing where ``log_radius`` is infinite (no graph). Not thread-safe:
+        call it only while nothing else uses this object.
 
         Parameters
         ----------
