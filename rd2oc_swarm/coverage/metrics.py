@@ -258,10 +258,7 @@ class GroundCost:
             ii, jj = np.nonzero((chord < r) & (bound < r))
             d = self._exact(x, node_ids, ii, jj)
             out[ii, jj] = d
-            long = np.isfinite(d) & (d >= 0.5 * r)
-            if long.any():
-                excess = float(np.max(bound[ii[long], jj[long]] / d[long])) - 1.0
-                self.margin = max(self.margin, MARGIN_FACTOR * excess)
+            self.margin = self._raised_margin(self.margin, bound[ii, jj], d)
             # The rest of the pairs that may be within log_radius: the graph's excess is at most ~margin.
             ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self.margin) * r))
             out[ii, jj] = self._exact(x, node_ids, ii, jj)
@@ -325,14 +322,19 @@ class GroundCost:
         ii, jj = np.nonzero((chord < r) & (bound < r))
         d = self.exact_pairs(self.nodes[ids[ii]], self.samples[jj])
         self._remember(ids[ii], jj, d)
-        long = np.isfinite(d) & (d >= 0.5 * r)
-        if long.any():
-            excess = float(np.max(bound[ii[long], jj[long]] / d[long])) - 1.0
-            self._ahead_margin = max(self._ahead_margin, MARGIN_FACTOR * excess)
+        self._ahead_margin = self._raised_margin(self._ahead_margin, bound[ii, jj], d)
         ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self._ahead_margin) * r))
         self._remember(ids[ii], jj, self.exact_pairs(self.nodes[ids[ii]], self.samples[jj]))
         self._prefetched[ids] = True
         return int(ids.size)
+
+    def _raised_margin(self, margin: float, bound: np.ndarray, d: np.ndarray) -> float:
+        """``margin`` raised to ``MARGIN_FACTOR`` times the graph's largest relative excess ``bound / d - 1``
+        over the solved pairs longer than ``log_radius / 2``."""
+        long = np.isfinite(d) & (d >= 0.5 * self._radius)
+        if not long.any():
+            return margin
+        return max(margin, MARGIN_FACTOR * (float(np.max(bound[long] / d[long])) - 1.0))
 
     def _remember(self, nodes: np.ndarray, jj: np.ndarray, d: np.ndarray) -> None:
         if self._memo is None:
