@@ -66,6 +66,8 @@ from ..launcher import child_env, free_tcp_endpoint, pid_runs, stop_foreign, sto
 #: The goals of issue 4.
 GOAL_RATIO = 1.5
 GOAL_MISSED_PCT = 1.0
+#: Steal time (% of the CPU time) above which the host starved this virtual machine: the figures say little.
+STARVED_STEAL_PCT = 5.0
 GOAL_AGENT_MB = 60.0
 
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -804,6 +806,9 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [f"host: {h['cpus']} CPUs, load average before {h['loadavg_before']}, after {h.get('loadavg_after')}, "
              f"steal {_f(h.get('steal_pct'), '.1f')} % of the CPU time while it ran; "
              f"this benchmark's own CPU {_f(h.get('bench_cpu_s'), '.1f')} s; agents' nice +{h.get('agent_nice')}"]
+    if h.get("starved"):
+        lines.append(f"  warning: the host took more than {STARVED_STEAL_PCT:g} % of this machine's CPU time (steal): "
+                     "the swarm ran on less than its cores, and the goals' figures say little")
     lo = result.get("lockstep")
     if lo:
         lines += [
@@ -908,7 +913,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["host"]["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     result["host"]["bench_cpu_s"] = time.process_time()
     _, total1, steal1 = machine_cpu()
-    result["host"]["steal_pct"] = 100.0 * (steal1 - steal0) / (total1 - total0) if total1 > total0 else None
+    steal = 100.0 * (steal1 - steal0) / (total1 - total0) if total1 > total0 else None
+    result["host"]["steal_pct"] = steal
+    result["host"]["starved"] = steal is not None and steal > STARVED_STEAL_PCT
     print(json.dumps(result) if args.json else format_table(result), flush=True)
     return 0
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rd2oc_swarm.bench.swarm import MISSED_TICKS, machine_cpu, miss_figures
+from rd2oc_swarm.bench.swarm import MISSED_TICKS, format_table, machine_cpu, miss_figures
 
 
 def _run(misses: np.ndarray) -> dict:
@@ -33,3 +33,11 @@ def test_missed_ticks_are_capped_and_empty_without_misses():
 def test_machine_cpu_counts_steal_inside_busy_inside_total():
     busy, total, steal = machine_cpu()
     assert 0.0 <= steal <= busy <= total and total > 0.0
+
+
+def test_the_table_warns_when_the_host_starved_the_machine():
+    host = {"cpus": 2, "loadavg_before": [0, 0, 0], "loadavg_after": [1, 1, 1], "bench_cpu_s": 1.0, "agent_nice": 5}
+    calm = format_table({"host": {**host, "steal_pct": 0.4, "starved": False}})
+    starved = format_table({"host": {**host, "steal_pct": 21.7, "starved": True}})
+    assert "steal 0.4 %" in calm and "warning" not in calm
+    assert "steal 21.7 %" in starved and "warning: the host took more than 5 %" in starved

@@ -109,6 +109,7 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
     _check_launch(lo["last_launch"], AGENTS, STEPS, probed=False)
 
     assert 0.0 <= result["host"]["steal_pct"] <= 100.0
+    assert result["host"]["starved"] == (result["host"]["steal_pct"] > 5.0)
     rt = result["realtime"]
     assert (rt["agents"], rt["steps"]) == (AGENTS, STEPS)
     assert rt["dt"] == named_scenario("paper").dt
