@@ -34,6 +34,8 @@ from rd2oc_swarm.priority import lower_priority
 
 #: Nice value of the finalizer child: it uses only CPU that nothing else wants.
 FINALIZER_NICE = 19
+#: Seconds the child waits for the prefetch thread's batch in hand before going on without its ground.
+STOP_WAIT_S = 2.0
 
 
 def _preload(figure: bool) -> None:
@@ -72,7 +74,8 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     prefetcher = Prefetcher(run_dir)
     prefetcher.start()
     raw = _read_all(requests)
-    ground = prefetcher.ground if prefetcher.stop() and prefetcher.error is None else None
+    # A batch still in hand after STOP_WAIT_S (no CPU for it: a machine busy with something else) is left behind.
+    ground = prefetcher.ground if prefetcher.stop(STOP_WAIT_S) and prefetcher.error is None else None
     if not raw:
         return 0
     print(f"rd2oc-world finalizer: W2 ground cost computed ahead for {prefetcher.bins_done} of the {prefetcher.bins_seen} bins "

@@ -110,3 +110,26 @@ def test_the_idle_policy_is_the_calling_threads_only():
     t.join()
     assert seen["set"] and seen["policy"] == os.SCHED_IDLE
     assert os.sched_getscheduler(0) != os.SCHED_IDLE
+
+
+@pytest.mark.timeout(30)
+def test_stop_gives_up_on_a_batch_that_gets_no_cpu(tmp_path, monkeypatch):
+    """stop(timeout) returns False while a batch is still in hand: the finalizer then goes on
+    without the ground instead of waiting for a thread that gets no CPU."""
+    run_dir = _journal(tmp_path)
+    inside, release = threading.Event(), threading.Event()
+
+    def stuck(self, node_ids):
+        inside.set()
+        release.wait(20)
+        return 0
+
+    monkeypatch.setattr(GroundCost, "prefetch", stuck)
+    pre = Prefetcher(run_dir)
+    pre.start()
+    assert inside.wait(10)
+    t0 = time.monotonic()
+    assert pre.stop(timeout=0.2) is False
+    assert time.monotonic() - t0 < 5
+    release.set()
+    assert pre.stop(timeout=10)
