@@ -203,6 +203,9 @@ def assemble(journal: Journal) -> dict[str, np.ndarray]:
         ``samples`` (N, n), ``beta0`` (N,), ``final_weights`` (N,),
         ``coverage`` (T + 1,), ``alphas`` (A,), ``ids`` (A,) int64,
         ``present`` (T + 1, A) bool, ``misses`` (T + 1, A) bool,
+        ``control_latency`` (T + 1, A) seconds from the world sending the
+        state to receiving the control in time (NaN where none came in time,
+        and for journals written before the world recorded it),
         ``delta_entries`` (T,); ``T + 1`` is the number of tick records.
 
     Raises
@@ -229,6 +232,7 @@ def assemble(journal: Journal) -> dict[str, np.ndarray]:
     controls = np.zeros((t1, na, n))
     present = np.zeros((t1, na), dtype=bool)
     misses = np.zeros((t1, na), dtype=bool)
+    latency = np.full((t1, na), np.nan)
     coverage = np.empty(t1)
     delta_entries = np.zeros(t1)
     belief = beta0.copy()
@@ -240,6 +244,8 @@ def assemble(journal: Journal) -> dict[str, np.ndarray]:
             if rec.get("u") is not None:
                 controls[k, cols] = unpack_array(rec["u"], "u")
             present[k, cols] = True
+            if rec.get("latency") is not None:
+                latency[k, cols] = unpack_array(rec["latency"], "latency")
         for i in rec.get("missed", []):
             if int(i) in col:
                 misses[k, col[int(i)]] = True
@@ -267,6 +273,7 @@ def assemble(journal: Journal) -> dict[str, np.ndarray]:
         "ids": np.array(ids, dtype=np.int64),
         "present": present,
         "misses": misses,
+        "control_latency": latency,
         "delta_entries": delta_entries[:-1],
     }
 

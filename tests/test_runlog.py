@@ -114,6 +114,18 @@ def test_assemble_marks_who_was_present_and_fills_the_gaps(tmp_path):
     np.testing.assert_array_equal(arrays["velocities"][0, 1], 0.0)
     np.testing.assert_allclose(arrays["final_weights"], [1 / 3 - 0.03, 1 / 3, 1 / 3])
     np.testing.assert_allclose(arrays["alphas"], [0.1, 0.1])
+    assert arrays["control_latency"].shape == (4, 2) and np.isnan(arrays["control_latency"]).all()  # none recorded
+
+
+def test_control_latency_lands_in_each_agents_column_and_nan_where_absent(tmp_path):
+    with JournalWriter(tmp_path, _header()) as j:
+        j.append(_tick(0, [3], joins=[3]))
+        rec = _tick(1, [1, 3], joins=[1])
+        rec["latency"] = pack_array(np.array([0.012, np.nan]))  # agent 3 missed tick 1
+        j.append(rec)
+    lat = assemble(read_journal(tmp_path))["control_latency"]
+    assert lat.shape == (2, 2)  # ids [1, 3]
+    assert np.isnan(lat[0]).all() and lat[1, 0] == 0.012 and np.isnan(lat[1, 1])
 
 
 @pytest.mark.parametrize("name", ["sphere", "paper"])

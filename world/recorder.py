@@ -7,9 +7,12 @@ records, so the journal can be built and checked without a network.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from typing import Any
+
+import numpy as np
 
 from rd2oc_swarm.runlog import pack_array
 
@@ -30,18 +33,21 @@ def header_record(core: WorldCore, swarm: str, mode: str) -> dict[str, Any]:
 
 
 def tick_record(core: WorldCore, result: TickResult, events: list[dict[str, Any]], wall: float,
-                rejected_messages: int = 0) -> dict[str, Any]:
+                rejected_messages: int = 0, latency: list[float | None] | None = None) -> dict[str, Any]:
     """One tick's record (see :mod:`rd2oc_swarm.runlog`).
 
     ``events`` gets a ``join`` event (with ``alpha`` and ``capacity``) for
-    every agent whose first tick this is.
+    every agent whose first tick this is. ``latency``: per agent of
+    ``result.ids``, seconds from the world sending its state to receiving
+    its control for this tick, None where none came in time (recorded as
+    NaN; the field is left out when not given).
     """
     events = list(events)
     for i in result.ids:
         b = core.bodies[i]
         if b.joined_at == result.tick:
             events.append({"event": "join", "id": i, "alpha": b.alpha, "capacity": b.capacity})
-    return {
+    record = {
         "kind": "tick",
         "tick": result.tick,
         "t": result.tick * core.dt,
@@ -60,6 +66,9 @@ def tick_record(core: WorldCore, result: TickResult, events: list[dict[str, Any]
         "delta_entries": result.delta_entries,
         "rejected_messages": rejected_messages,
     }
+    if latency is not None:
+        record["latency"] = pack_array(np.array([math.nan if t is None else t for t in latency], dtype=np.float64))
+    return record
 
 
 def end_record(core: WorldCore, reason: str, complete: bool, wall: float, rejected_messages: int = 0) -> dict[str, Any]:
@@ -72,3 +81,6 @@ def end_record(core: WorldCore, reason: str, complete: bool, wall: float, reject
         "wall": wall,
         "rejected_messages": rejected_messages,
     }
+    if latency is not None:
+        record["latency"] = pack_array(np.array([math.nan if t is None else t for t in latency], dtype=np.float64))
+    return record

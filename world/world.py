@@ -197,6 +197,8 @@ class World:
         self.tick_events: list[dict[str, Any]] = []
         self._late_deltas: dict[int, Any] = {}
         self.leaving: dict[int, float] = {}
+        self._sent_at: dict[int, float] = {}  # when each agent's state went out (monotonic s)
+        self.latency: dict[int, float] = {}  # state sent -> its on-time control received (s)
         self._reported: set[int] = set()
         self.session: Any = None
         self.journal: JournalWriter | None = None
@@ -222,7 +224,7 @@ class World:
         self.events.put(event, EVENT_QUEUE)
 
     def _on_control(self, sample: Any) -> None:
-        self._put(("control", str(sample.key_expr), sample.payload.to_bytes()))
+        self._put(("control", str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -350,7 +352,7 @@ class World:
         kind = ev[0]
         try:
             if kind == "control":
-                self._handle_control(ev[1], ev[2])
+                self._handle_control(ev[1], ev[2], ev[3] if len(ev) > 3 else None)  # (kind, key, payload, arrived)
             elif kind == "alive":
                 self._handle_alive(ev[1], ev[2])
             elif kind == "query":
@@ -358,7 +360,7 @@ class World:
         except ProtocolError as exc:
             self.reject(kind, exc)
 
-    def _handle_control(self, key: str, payload: bytes) -> None:
+    def _handle_control(self, key: str, payload: bytes, arrived: float | None = None) -> None:
         agent_id = keys.parse_agent_id(key, self.swarm)
         if not key.endswith("/control"):
             raise ProtocolError(f"key {key!r:.80}: not a control key")
@@ -386,6 +388,9 @@ class World:
                 raise ProtocolError(f"control.u of agent {agent_id}: {exc}") from None
             self.controls[agent_id] = Control(u, msg.delta)
             self.awaiting.discard(agent_id)
+            sent = self._sent_at.get(agent_id)
+            if arrived is not None and sent is not None:
+                self.latency[agent_id] = max(arrived - sent, 0.0)
             self.leaving.pop(agent_id, None)
             return
         self.late += 1
@@ -633,23 +638,28 @@ class World:
         self.left = set()
         self.leaving = {}
         self._late_deltas = {}
+        self.latency = {}
+        sent_at = self._sent_at = {}
         tick = self.core.tick
         if self.mode == "lockstep":
             # each state goes out as soon as it is made: the first agents work while the world makes the others
             for i in ids:
                 self._publisher(i).put(self._state_payload(self.core.bodies[i], tick, inboxes[i], final))
+                sent_at[i] = time.monotonic()
         else:
             # realtime: every payload first, then the puts, so that every agent gets the same share of the tick
             # (agents woken early would take the CPU from the world still making the others' states)
             payloads = [self._state_payload(self.core.bodies[i], tick, inboxes[i], final) for i in ids]
             for i, payload in zip(ids, payloads):
                 self._publisher(i).put(payload)
+                sent_at[i] = time.monotonic()
         return ids, inboxes
 
     def _record(self, result: TickResult) -> None:
         assert self.journal is not None
         events, self.tick_events = self.tick_events, []
-        self.journal.append(tick_record(self.core, result, events, time.monotonic() - self.t_start, self.rejected_messages))
+        self.journal.append(tick_record(self.core, result, events, time.monotonic() - self.t_start, self.rejected_messages,
+                                        latency=[self.latency.get(i) for i in result.ids]))
 
     def _loop(self) -> tuple[str, bool]:
         """The ticks; returns (reason the run ended, whether it reached its last tick)."""

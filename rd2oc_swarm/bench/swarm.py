@@ -19,11 +19,14 @@ end):
 2. **Real time.** ``launch --realtime`` (default 32 agents, 150 ticks at the
    scenario's ``dt``): missed agent-ticks (``misses`` over the agent-ticks
    that expected a control), ticks with any miss, late controls, overruns;
-   tick durations from the journal; the tick latency seen by a probe (a
-   zenoh client on the same router subscribed to the first and last
-   agent's state and to every control: for each control of tick ``k``, its
-   arrival minus the arrival of tick ``k``'s first state, which the world
-   publishes first); and where the time goes: CPU seconds of the world,
+   tick durations and each control's latency from the journal (the world
+   records, per agent and tick, its put of the state to the control's
+   arrival); with ``--probe``, also the latency seen by a probe (a zenoh
+   client on the same router subscribed to the first and last agent's
+   state and to every control: for each control of tick ``k``, its arrival
+   minus the arrival of tick ``k``'s first state, which the world publishes
+   first: an observer that adds its own load, so it is off by default);
+   and where the time goes: CPU seconds of the world,
    the agents and the router during the tick loop (``/proc/<pid>/stat``),
    against the loop's wall time and the whole machine's busy time
    (``/proc/stat``), and the share of the world's and agents' CPU by
@@ -34,9 +37,11 @@ end):
    MB are 10**6 bytes.
 
 Both commands run with :func:`rd2oc_swarm.launcher.child_env` (one BLAS
-thread per process) and ``--no-plot``. The world does not record per-agent
-latencies, so the probe's figure is the closest measured from outside: it
-includes the router's hop to the probe, not the world's queueing. ``--json``
+thread per process) and ``--no-plot``. The journal's latency is the
+world's view, from its put of the state to its zenoh callback receiving the
+control (both router hops and the agent's work, not the world's own queue
+before it handles the control); the probe's includes its own hop from the
+router instead. ``--json``
 prints one JSON line instead of the table. Also runs as
 ``python -m rd2oc_swarm.bench.swarm``.
 """
@@ -522,6 +527,7 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
     walls = [float(t["wall"]) for t in journal.ticks]
     with np.load(run_dir / "trajectory.npz") as npz:
         positions, present, misses = npz["positions"], npz["present"], npz["misses"]
+        latency = npz["control_latency"] if "control_latency" in npz.files else None
     probe_figs = tick_probe.figures(0, agents - 1, float(metrics["dt"])) if tick_probe is not None else None
     loop_s = float(journal.end["wall"]) if journal.end else walls[-1]
     w0, w1, how = t_ready, min(t_ready + loop_s, t_exit), "ready line + journal's loop"
@@ -539,6 +545,7 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
         "positions": positions,
         "present": present,
         "misses": misses,
+        "latency": latency,
         "sampler": sampler,
         "probe": probe_figs,
         "window": (w0, w1, how),
@@ -653,6 +660,15 @@ def miss_figures(run: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def latency_figures(run: dict[str, Any]) -> dict[str, Any] | None:
+    """Control latency as the world recorded it (state put to control received, on-time controls only), ms."""
+    lat = run.get("latency")
+    if lat is None:
+        return None
+    values = lat[np.isfinite(lat)]
+    return {"latency_ms": percentiles(values * 1e3), "recorded": int(values.size)}
+
+
 def _launch_summary(run: dict[str, Any]) -> dict[str, Any]:
     return {
         "mode": run["metrics"].get("mode"),
@@ -660,6 +676,7 @@ def _launch_summary(run: dict[str, Any]) -> dict[str, Any]:
         "ready_s": run["ready_s"],
         "ticks": tick_figures(run),
         "misses": miss_figures(run),
+        "latency": latency_figures(run),
         "probe": run["probe"],
         "cpu": cpu_figures(run),
         "memory": memory_figures(run),
@@ -718,7 +735,7 @@ def realtime_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
     """One ``launch --realtime`` run."""
     sc = _scenario_args(args.scenario, args.realtime_agents, args.realtime_steps, args.seed, args.samples)
     run = run_launch("realtime", sc, args.realtime_agents, base / "realtime", args.timeout, args.tick_timeout,
-                     args.ready_timeout, args.interval, not args.no_probe, _launch_extra(args))
+                     args.ready_timeout, args.interval, args.probe, _launch_extra(args))
     summary = _launch_summary(run)
     dt = float(run["metrics"]["dt"])
     missed = summary["misses"]["missed_pct"]
@@ -777,6 +794,10 @@ def _launch_lines(s: dict[str, Any]) -> list[str]:
     ]
     if m["missed_ticks"]:
         lines.append("  ticks with misses (tick: agents): " + ", ".join(f"{k}: {n}" for k, n in m["missed_ticks"]))
+    lat = s.get("latency")
+    if lat:
+        lines.append(f"  control latency, the world's put of a state to its control's arrival (journal): "
+                     f"{_pct(lat['latency_ms'], 'ms')}; {lat['recorded']} on-time controls")
     if p:
         lines += [
             f"  control latency after the tick's first state (probe): {_pct(p['latency_ms'], 'ms')}; "
@@ -862,8 +883,8 @@ def _parser() -> argparse.ArgumentParser:
     add("--agent-nice", type=niceness, default=None, metavar="N", help="launch --agent-nice (default: launch's)")
     add("--timeout", type=float, default=900.0, metavar="S", help="seconds each command may run (default 900)")
     add("--interval", type=float, default=0.5, metavar="S", help="seconds between /proc samples (default 0.5)")
-    add("--no-probe", action="store_true", help="no zenoh probe in the realtime run (no latency figures; the lockstep "
-        "launches never have one)")
+    add("--probe", action="store_true", help="a zenoh probe beside the realtime run: latency after each tick's first "
+        "state as seen on the router, publish spread, message sizes (it adds load; the lockstep launches never have one)")
     add("--keep", metavar="DIR", default=None, help="keep the run folders under DIR (must not exist or be empty)")
     add("--json", action="store_true", help="one JSON line instead of the table")
     return p

@@ -50,6 +50,9 @@ def _check_launch(s: dict, agents: int, steps: int, probed: bool) -> None:
     assert 0 <= m["misses"] <= m["agent_ticks"] and 0.0 <= m["missed_pct"] <= 100.0
     assert sum(n for _, n in m["missed_ticks"]) == m["misses"]  # (a short run: fewer ticks with misses than listed)
     assert m["complete"] is True and m["rejected_messages"] == 0
+    lat = s["latency"]  # the journal's: every agent-tick with an on-time control, the final tick included
+    assert 0 < lat["recorded"] <= m["agent_ticks_with_final"] - m["misses"]
+    assert 0 <= lat["latency_ms"]["p50"] <= lat["latency_ms"]["p99"] <= lat["latency_ms"]["max"]
     p = s["probe"]
     c = s["cpu"]
     if probed:
@@ -82,7 +85,7 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
     runs = tmp_path / "runs"
     cmd = [sys.executable, "-m", "rd2oc_swarm.bench.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps",
            str(STEPS), "--realtime-agents", str(AGENTS), "--realtime-steps", str(STEPS), "--samples", "120",
-           "--interval", "0.2", "--repeat", "1", "--keep", str(runs), "--json"]  # fmt: skip
+           "--interval", "0.2", "--repeat", "1", "--probe", "--keep", str(runs), "--json"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env=child_env())
     try:

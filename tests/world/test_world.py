@@ -125,6 +125,28 @@ def test_controls_are_checked_against_what_the_world_knows(world):
     assert list(world.controls) == [0] and world.awaiting == set() and world.core.bodies[0].pid == 77
 
 
+def test_each_on_time_control_records_its_latency_into_the_journal(world):
+    """Latency: from the world's put of an agent's state to its control's arrival (the zenoh
+    callback's timestamp); none for an agent whose control missed the tick."""
+    from rd2oc_swarm.runlog import assemble, read_journal
+
+    for i in (0, 1):
+        _setup(world, i)
+        world._handle(("alive", keys.alive_key(SW, i), True))
+    world.journal = world_module.JournalWriter(world.run_dir, world_module.header_record(world.core, SW, "lockstep"))
+    world.t_start = 0.0
+    ids, inboxes = world._begin_tick(final=False)
+    assert ids == [0, 1] and len(world.publishers[0].sent) == 1 and set(world._sent_at) == {0, 1}
+    msg = protocol.ControlMsg(swarm=SW, id=0, tick=0, u=np.zeros(3), delta=LedgerDelta(40, {}), pid=77)
+    world._handle(("control", keys.control_key(SW, 0), protocol.encode_control(msg), world._sent_at[0] + 0.025))
+    assert world.latency == {0: pytest.approx(0.025)}
+    result = world.core.step(ids, inboxes, dict(world.controls))
+    world._record(result)
+    world.journal.close()
+    lat = assemble(read_journal(world.run_dir))["control_latency"]
+    assert lat.shape == (1, 2) and lat[0, 0] == pytest.approx(0.025) and np.isnan(lat[0, 1])
+
+
 def test_a_token_gone_mid_tick_leaves_after_a_grace(world):
     for i in (0, 1):
         _setup(world, i)
