@@ -65,14 +65,24 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     # world's session would only rank it against the world: it would take the world's share when the world waits).
     lower_priority(FINALIZER_NICE, new_session=True)
     try:
-        _preload(figure)
+        # What the prefetch thread runs, imported here first: no two threads import at once.
+        from rd2oc_swarm import runlog, scenario  # noqa: F401
+        from rd2oc_swarm.coverage import metrics  # noqa: F401
+
+        from .prefetch import Prefetcher
     except Exception:  # noqa: BLE001 -- the world then writes the files itself
         traceback.print_exc()
         return 1
-    from .prefetch import Prefetcher
-
+    # The head start before the rest of the imports: its thread computes (mostly in C, without the
+    # GIL) while this one imports POT and matplotlib.
     prefetcher = Prefetcher(run_dir)
     prefetcher.start()
+    try:
+        _preload(figure)
+    except Exception:  # noqa: BLE001 -- the world then writes the files itself
+        traceback.print_exc()
+        prefetcher.stop(STOP_WAIT_S)
+        return 1
     raw = _read_all(requests)
     # A batch still in hand after STOP_WAIT_S (no CPU for it: a machine busy with something else) is left behind.
     ground = prefetcher.ground if prefetcher.stop(STOP_WAIT_S) and prefetcher.error is None else None
