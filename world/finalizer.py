@@ -88,8 +88,9 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     ground = prefetcher.ground if prefetcher.stop(STOP_WAIT_S) and prefetcher.error is None else None
     if not raw:
         return 0
-    print(f"rd2oc-world finalizer: W2 ground cost computed ahead for {prefetcher.bins_done} of the {prefetcher.bins_seen} bins "
-          f"visited" + (f" (ended early: {prefetcher.error})" if prefetcher.error else ""), file=sys.stderr, flush=True)
+    ended = f" (ended early: {prefetcher.error})" if prefetcher.error else ""
+    print(f"rd2oc-world finalizer: W2 ground cost computed ahead for {prefetcher.bins_done} of the "
+          f"{prefetcher.bins_seen} bins visited{ended}", file=sys.stderr, flush=True)
     from rd2oc_swarm.errors import Rd2ocError
     from rd2oc_swarm.runlog import finalize
 

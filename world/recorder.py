@@ -81,6 +81,3 @@ def end_record(core: WorldCore, reason: str, complete: bool, wall: float, reject
         "wall": wall,
         "rejected_messages": rejected_messages,
     }
-    if latency is not None:
-        record["latency"] = pack_array(np.array([math.nan if t is None else t for t in latency], dtype=np.float64))
-    return record
