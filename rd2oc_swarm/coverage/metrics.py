@@ -254,14 +254,8 @@ class GroundCost:
             out[ii, jj] = self._exact(x, node_ids, ii, jj)
         else:
             bound = self._graph_bound(x, node_ids)
-            # d <= bound: pairs the graph puts within log_radius are within it.
-            ii, jj = np.nonzero((chord < r) & (bound < r))
-            d = self._exact(x, node_ids, ii, jj)
+            ii, jj, d, self.margin = self._within_bound(x, node_ids, chord, bound, self.margin)
             out[ii, jj] = d
-            self.margin = self._raised_margin(self.margin, bound[ii, jj], d)
-            # The rest of the pairs that may be within log_radius: the graph's excess is at most ~margin.
-            ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self.margin) * r))
-            out[ii, jj] = self._exact(x, node_ids, ii, jj)
         bad = np.isnan(out)
         if bad.any():
             rows = np.flatnonzero(bad.any(axis=1))
@@ -317,16 +311,30 @@ class GroundCost:
         ids = ids[~self._prefetched[ids] & ~self._have_rows[ids]]
         if ids.size == 0:
             return 0
-        bound = self._graph_from_nodes(ids)
-        chord = cdist(self.nodes[ids], self.samples)
-        ii, jj = np.nonzero((chord < r) & (bound < r))
-        d = self.exact_pairs(self.nodes[ids[ii]], self.samples[jj])
+        x = self.nodes[ids]
+        ii, jj, d, self._ahead_margin = self._within_bound(x, ids, cdist(x, self.samples), self._graph_from_nodes(ids),
+                                                           self._ahead_margin)
         self._remember(ids[ii], jj, d)
-        self._ahead_margin = self._raised_margin(self._ahead_margin, bound[ii, jj], d)
-        ii, jj = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + self._ahead_margin) * r))
-        self._remember(ids[ii], jj, self.exact_pairs(self.nodes[ids[ii]], self.samples[jj]))
         self._prefetched[ids] = True
         return int(ids.size)
+
+    def _within_bound(self, x: np.ndarray, node_ids: np.ndarray | None, chord: np.ndarray, bound: np.ndarray,
+                      margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The exact distances of the graph path: ``(ii, jj, d, margin')`` for the pairs ``(x[ii], samples[jj])``.
+
+        First the pairs the graph puts within ``log_radius`` (``d <= bound``:
+        they are within it), which raise ``margin`` to ``margin'``; then the
+        rest of those that may be within it, the graph's excess being at most
+        about ``margin'``: ``bound < (1 + margin') log_radius``. ``chord`` and
+        ``bound`` have shape [len(x), N].
+        """
+        r = self._radius
+        ii, jj = np.nonzero((chord < r) & (bound < r))
+        d = self._exact(x, node_ids, ii, jj)
+        margin = self._raised_margin(margin, bound[ii, jj], d)
+        i2, j2 = np.nonzero((chord < r) & (bound >= r) & (bound < (1.0 + margin) * r))
+        d2 = self._exact(x, node_ids, i2, j2)
+        return np.concatenate([ii, i2]), np.concatenate([jj, j2]), np.concatenate([d, d2]), margin
 
     def _raised_margin(self, margin: float, bound: np.ndarray, d: np.ndarray) -> float:
         """``margin`` raised to ``MARGIN_FACTOR`` times the graph's largest relative excess ``bound / d - 1``
