@@ -29,6 +29,10 @@ def _bench(args: argparse.Namespace, rest: list[str]) -> int:
         from .bench import sim
 
         return sim.main(rest)
+    if args.what == "stall":
+        from .bench import stall
+
+        return stall.main(rest)
     from .bench import swarm
 
     return swarm.main(rest)
@@ -182,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(handler=_plot)
 
     bench = sub.add_parser("bench", help="run a benchmark and print its figures (bench WHAT --help)", add_help=False)
-    bench.add_argument("what", choices=["geometry", "step", "sim", "swarm", "netns"], help="which benchmark")
+    bench.add_argument("what", choices=["geometry", "step", "sim", "swarm", "stall", "netns"], help="which benchmark")
     bench.set_defaults(handler=_bench, passthrough=True)
 
     exp = sub.add_parser(

@@ -17,7 +17,10 @@ end):
    without; tick loops 4.80 and 4.60 s). Their CPU figures are over the tick
    loop as the journal times it, from the launcher's ready line.
 2. **Real time.** ``launch --realtime`` (default 32 agents, 150 ticks at the
-   scenario's ``dt``): missed agent-ticks (``misses`` over the agent-ticks
+   scenario's ``dt``), ``--realtime-repeat`` times one after the other
+   (default 3; the goal is judged on the median run's missed share, as the
+   lockstep ratio is of medians, and every run's share, latency and steal
+   are listed): missed agent-ticks (``misses`` over the agent-ticks
    that expected a control), ticks with any miss, late controls, overruns;
    tick durations and each control's latency from the journal (the world
    records, per agent and tick, its put of the state to the control's
@@ -449,10 +452,15 @@ def _poll(pred: Callable[[], Any], deadline: float, interval: float = 0.05) -> A
 
 def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Path, timeout: float,
                tick_timeout: float, ready_timeout: float, interval: float, probe: bool,
-               extra: Sequence[str] = ()) -> dict[str, Any]:
+               extra: Sequence[str] = (), during: Callable[[dict[str, Any], Path, float], Any] | None = None,
+               ) -> dict[str, Any]:
     """One ``rd2oc-swarm launch`` with ``/proc`` sampling and (optionally) the tick probe.
 
-    ``extra``: more ``launch`` options (e.g. ``--agent-nice 0``).
+    ``extra``: more ``launch`` options (e.g. ``--agent-nice 0``). ``during``:
+    called once the swarm is ready, with the run's ``pids.json`` as it is
+    then, the run folder and the deadline (monotonic); what it returns is
+    the result's ``during`` (:mod:`rd2oc_swarm.bench.stall` freezes the
+    swarm from there).
 
     Returns
     -------
@@ -462,7 +470,7 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
         ``wall``), ``loop_s``, ``positions``, ``present``, ``misses``,
         the sampler and the probe's figures, ``window`` (monotonic times
         of the tick loop), ``leftover`` (pids that had to be ended after
-        the launcher).
+        the launcher), ``during`` (what ``during`` returned, or None).
 
     Raises
     ------
@@ -508,6 +516,7 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
         t_ready = time.monotonic()
         if not isinstance(ready, str):
             raise BenchError(f"launch not ready (exit {proc.poll()}): {err.tail()}")
+        during_result = None if during is None else during(_read_pids(run_dir) or pids, run_dir, deadline)
         try:
             code = proc.wait(timeout=max(deadline - time.monotonic(), 0.0))
         except subprocess.TimeoutExpired:
@@ -550,6 +559,7 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
         "probe": probe_figs,
         "window": (w0, w1, how),
         "leftover": leftover,
+        "during": during_result,
     }
 
 
@@ -731,20 +741,70 @@ def lockstep_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
     }
 
 
+def median_run(missed_pct: Sequence[float | None]) -> int:
+    """The index of the median run by missed share; for an even count the worse of the two middle ones.
+
+    A run without a share (no agent-tick expected a control) ranks as the
+    worst. Ties keep the runs' order.
+    """
+    if not missed_pct:
+        raise ValueError("median_run: no runs")
+    order = sorted(range(len(missed_pct)), key=lambda r: (missed_pct[r] is None, missed_pct[r] or 0.0))
+    return order[len(order) // 2]
+
+
+def _run_brief(s: dict[str, Any]) -> dict[str, Any]:
+    """One realtime run's figures that the verdict and the table compare across runs."""
+    m, c, lat = s["misses"], s["cpu"], (s["latency"] or {}).get("latency_ms") or {}
+    steal = c["steal_pct"]
+    return {
+        "missed_pct": m["missed_pct"],
+        "misses": m["misses"],
+        "ticks_with_miss_pct": m["ticks_with_miss_pct"],
+        "first_missed_tick": m["missed_ticks"][0][0] if m["missed_ticks"] else None,
+        "latency_p50_ms": lat.get("p50"),
+        "latency_p99_ms": lat.get("p99"),
+        "steal_pct": steal,
+        "starved": steal is not None and steal > STARVED_STEAL_PCT,
+        "agent_ms_per_tick": c["agent_ms_per_tick"],
+        "world_ms_per_tick": c["world_ms_per_tick"],
+        "agent_hwm_mb_max": (s["memory"]["agents"].get("hwm_mb") or {}).get("max"),
+        "goal_met": m["missed_pct"] is not None and m["missed_pct"] < GOAL_MISSED_PCT,
+    }
+
+
 def realtime_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
-    """One ``launch --realtime`` run."""
+    """``args.realtime_repeat`` ``launch --realtime`` runs, one after the other.
+
+    The verdict is on the median run's missed share (:func:`median_run`),
+    as the lockstep ratio is of medians: on a shared host one run can fall
+    on a stretch where the host takes the cores away. The median run's
+    figures come in full, every run's in ``runs``.
+    """
     sc = _scenario_args(args.scenario, args.realtime_agents, args.realtime_steps, args.seed, args.samples)
-    run = run_launch("realtime", sc, args.realtime_agents, base / "realtime", args.timeout, args.tick_timeout,
-                     args.ready_timeout, args.interval, args.probe, _launch_extra(args))
-    summary = _launch_summary(run)
-    dt = float(run["metrics"]["dt"])
-    missed = summary["misses"]["missed_pct"]
+    summaries, dts, nominal = [], [], []
+    for r in range(args.realtime_repeat):
+        run = run_launch("realtime", sc, args.realtime_agents, base / f"realtime-{r}", args.timeout, args.tick_timeout,
+                         args.ready_timeout, args.interval, args.probe, _launch_extra(args))
+        summaries.append(_launch_summary(run))
+        dts.append(float(run["metrics"]["dt"]))
+        nominal.append(dts[-1] * len(run["journal_walls"]))
+    briefs = [_run_brief(s) for s in summaries]
+    mid = median_run([b["missed_pct"] for b in briefs])
+    summary = dict(summaries[mid])
+    missed = briefs[mid]["missed_pct"]
     summary.update({
         "scenario": args.scenario,
         "agents": args.realtime_agents,
         "steps": args.realtime_steps,
-        "dt": dt,
-        "nominal_loop_s": dt * (len(run["journal_walls"])),
+        "dt": dts[mid],
+        "nominal_loop_s": nominal[mid],
+        "repeat": args.realtime_repeat,
+        "median_run": mid,
+        "runs": briefs,
+        "missed_pct_median": missed,
+        "runs_meeting_goal": sum(b["goal_met"] for b in briefs),
+        "agent_goal_met_all_runs": all(s["memory"]["agent_goal_met"] for s in summaries),
         "goal_missed_pct": GOAL_MISSED_PCT,
         "goal_met": missed is not None and missed < GOAL_MISSED_PCT,
     })  # fmt: skip
@@ -851,9 +911,17 @@ def format_table(result: dict[str, Any]) -> str:
         lines += [
             "",
             f"realtime: {rt['scenario']}, {rt['agents']} agents x {rt['steps']} ticks at dt {rt['dt']:g} s "
-            f"(nominal {rt['nominal_loop_s']:.1f} s)",
+            f"(nominal {rt['nominal_loop_s']:.1f} s), {rt['repeat']} run(s) one after the other",
+            *(f"  run {r + 1}: missed {_f(b['missed_pct'])} % ({b['misses']} agent-ticks"
+              + (f", from tick {b['first_missed_tick']}" if b["first_missed_tick"] is not None else "")
+              + f"), latency p50 {_f(b['latency_p50_ms'], '.1f')} / p99 {_f(b['latency_p99_ms'], '.1f')} ms, "
+              f"agents' VmHWM max {_f(b['agent_hwm_mb_max'], '.1f')} MB, steal {_f(b['steal_pct'], '.1f')} %"
+              + (" (starved)" if b["starved"] else "")
+              for r, b in enumerate(rt["runs"])),
+            f"  the median run (run {rt['median_run'] + 1}) in detail:",
             *_launch_lines(rt),
-            f"  goal: missed < {rt['goal_missed_pct']:g} %: {'met' if rt['goal_met'] else 'NOT met'}",
+            f"  goal: missed < {rt['goal_missed_pct']:g} % in the median run: {'met' if rt['goal_met'] else 'NOT met'} "
+            f"({rt['runs_meeting_goal']} of {rt['repeat']} runs under it)",
         ]
     return "\n".join(lines)
 
@@ -875,6 +943,9 @@ def _parser() -> argparse.ArgumentParser:
              "one pair moves by +-20 %% on a shared machine)")
     add("--realtime-agents", type=int, default=32, metavar="N", help="agents of the realtime run (default 32)")
     add("--realtime-steps", type=int, default=150, metavar="K", help="ticks of the realtime run (default 150)")
+    add("--realtime-repeat", type=int, default=3, metavar="N",
+        help="realtime runs, one after the other; the goal is judged on the median run's missed share, every run "
+             "is reported (default 3: one run can fall on a stretch where the host takes the cores away)")
     add("--skip-lockstep", action="store_true", help="no lockstep/simulate runs")
     add("--skip-realtime", action="store_true", help="no realtime run")
     add("--tick-timeout", type=float, default=10.0, metavar="S",
@@ -891,7 +962,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _check(args: argparse.Namespace) -> str | None:
-    for name in ("lockstep_agents", "lockstep_steps", "realtime_agents", "realtime_steps", "repeat"):
+    for name in ("lockstep_agents", "lockstep_steps", "realtime_agents", "realtime_steps", "repeat", "realtime_repeat"):
         if getattr(args, name) < 1:
             return f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}"
     if args.samples is not None and args.samples < 1:

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from rd2oc_swarm.bench.swarm import MISSED_TICKS, format_table, machine_cpu, miss_figures
+from rd2oc_swarm.bench.swarm import MISSED_TICKS, format_table, machine_cpu, median_run, miss_figures
 
 
 def _run(misses: np.ndarray) -> dict:
@@ -41,3 +44,23 @@ def test_the_table_warns_when_the_host_starved_the_machine():
     starved = format_table({"host": {**host, "steal_pct": 21.7, "starved": True}})
     assert "steal 0.4 %" in calm and "warning" not in calm
     assert "steal 21.7 %" in starved and "warning: the host took more than 5 %" in starved
+
+
+@given(st.lists(st.one_of(st.none(), st.floats(min_value=0.0, max_value=100.0)), min_size=1, max_size=9))
+def test_median_run_is_the_middle_run_and_the_worse_middle_one_for_an_even_count(shares):
+    k = median_run(shares)
+    worst = float("inf")
+    rank = [worst if v is None else v for v in shares]
+    n = len(shares)
+    assert 0 <= k < n
+    # the upper median: at least n // 2 + 1 runs are no worse, and at least n - n // 2 no better
+    assert sum(r <= rank[k] for r in rank) >= n // 2 + 1
+    assert sum(r >= rank[k] for r in rank) >= n - n // 2
+
+
+def test_median_run_ranks_a_run_without_a_share_as_the_worst_and_refuses_no_runs():
+    assert median_run([None, 0.5, 0.2]) == 1
+    assert median_run([3.0, None]) == 1
+    assert median_run([0.0, 1.4]) == 1  # two runs: the worse one decides
+    with pytest.raises(ValueError, match="no runs"):
+        median_run([])

@@ -43,6 +43,20 @@ def swarm_name() -> str:
     return f"it{os.getpid()}x{next(_counter)}"
 
 
+def run_pids(root: Path) -> dict[int, tuple[str, ...]]:
+    """Every process named in the ``pids.json`` of the run folders under ``root``, with the words of its command line."""
+    out: dict[int, tuple[str, ...]] = {}
+    for f in root.glob("*/pids.json"):
+        with contextlib.suppress(OSError, ValueError):
+            p = json.loads(f.read_text())
+            out[p["router"]] = ("rd2oc_swarm.router",)
+            out[p["world"]] = ("world",)
+            out[p["launcher"]] = ("launch",)
+            for i, pid in p["agents"].items():
+                out[pid] = ("agent", "--id", str(i))
+    return out
+
+
 class Lines:
     """Collects a pipe's lines on a thread."""
 

@@ -21,24 +21,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rd2oc_swarm.bench.swarm import main, percentiles
+from rd2oc_swarm.bench.swarm import format_table, main, percentiles
 from rd2oc_swarm.launcher import child_env, pid_runs, stop_foreign
 from rd2oc_swarm.scenario import named_scenario
 
+from .harness import run_pids
+
 AGENTS, STEPS = 3, 20
-
-
-def _run_pids(root: Path) -> dict[int, tuple[str, ...]]:
-    out: dict[int, tuple[str, ...]] = {}
-    for f in root.glob("*/pids.json"):
-        with contextlib.suppress(OSError, ValueError):
-            p = json.loads(f.read_text())
-            out[p["router"]] = ("rd2oc_swarm.router",)
-            out[p["world"]] = ("world",)
-            out[p["launcher"]] = ("launch",)
-            for i, pid in p["agents"].items():
-                out[pid] = ("agent", "--id", str(i))
-    return out
 
 
 def _check_launch(s: dict, agents: int, steps: int, probed: bool) -> None:
@@ -85,7 +74,7 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
     runs = tmp_path / "runs"
     cmd = [sys.executable, "-m", "rd2oc_swarm.bench.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps",
            str(STEPS), "--realtime-agents", str(AGENTS), "--realtime-steps", str(STEPS), "--samples", "120",
-           "--interval", "0.2", "--repeat", "1", "--probe", "--keep", str(runs), "--json"]  # fmt: skip
+           "--interval", "0.2", "--repeat", "1", "--realtime-repeat", "2", "--probe", "--keep", str(runs), "--json"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env=child_env())
     try:
@@ -94,7 +83,7 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
-        left = stop_foreign(_run_pids(runs), timeouts=(5.0, 3.0, 2.0))
+        left = stop_foreign(run_pids(runs), timeouts=(5.0, 3.0, 2.0))
     assert proc.returncode == 0, err[-3000:]
     assert not left, f"processes left running: {left}"
     result = json.loads(out.strip().splitlines()[-1])
@@ -114,16 +103,31 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
     assert 0.0 <= result["host"]["steal_pct"] <= 100.0
     assert result["host"]["starved"] == (result["host"]["steal_pct"] > 5.0)
     rt = result["realtime"]
-    assert (rt["agents"], rt["steps"]) == (AGENTS, STEPS)
+    assert (rt["agents"], rt["steps"], rt["repeat"]) == (AGENTS, STEPS, 2)
     assert rt["dt"] == named_scenario("paper").dt
-    assert rt["goal_met"] == (rt["misses"]["missed_pct"] < rt["goal_missed_pct"])
+    shares = [b["missed_pct"] for b in rt["runs"]]
+    assert len(shares) == 2 and rt["missed_pct_median"] == max(shares)  # two runs: the worse one decides
+    assert rt["misses"]["missed_pct"] == rt["runs"][rt["median_run"]]["missed_pct"] == rt["missed_pct_median"]
+    assert rt["goal_met"] == (rt["missed_pct_median"] < rt["goal_missed_pct"])
+    assert rt["runs_meeting_goal"] == sum(v < rt["goal_missed_pct"] for v in shares)
+    for b in rt["runs"]:
+        assert b["starved"] == (b["steal_pct"] > 5.0)
+        assert 0 <= b["latency_p50_ms"] <= b["latency_p99_ms"]
+    assert rt["agent_goal_met_all_runs"] == all(b["agent_hwm_mb_max"] <= 60.0 for b in rt["runs"])
+    assert rt["runs"][rt["median_run"]]["agent_hwm_mb_max"] == rt["memory"]["agents"]["hwm_mb"]["max"]
     _check_launch(rt, AGENTS, STEPS, probed=True)
+    assert sorted(p.name for p in runs.iterdir() if p.name.startswith("realtime")) == ["realtime-0", "realtime-1"]
+    table = format_table(result)  # the same figures as text: every run, then the median one in detail
+    assert "run 1: missed" in table and "run 2: missed" in table
+    assert f"the median run (run {rt['median_run'] + 1}) in detail" in table
+    assert f"({rt['runs_meeting_goal']} of 2 runs under it)" in table
 
 
 @pytest.mark.parametrize(
     ("argv", "match"),
     [
         (["--repeat", "0"], "--repeat: expected a positive integer"),
+        (["--realtime-repeat", "0"], "--realtime-repeat: expected a positive integer"),
         (["--realtime-agents", "-1"], "--realtime-agents: expected a positive integer"),
         (["--samples", "0"], "--samples: expected a positive integer"),
         (["--interval", "0"], "--interval: expected a positive number"),
