@@ -27,7 +27,6 @@ import json
 import os
 import signal
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -39,7 +38,8 @@ import numpy as np
 from ..argtypes import niceness
 from ..launcher import pid_runs
 from ..runlog import JOURNAL
-from .swarm import BenchError, _pid_words, _scenario_args, miss_figures, percentiles, run_launch
+from .swarm import (BenchError, _pid_words, _scenario_args, launch_problem, miss_figures, percentiles, run_folders,
+                    run_launch)
 
 #: Ticks after the last SIGCONT still counted as the stall's (the tick in flight, and the next one's catch-up).
 AFTER_TICKS = 2
@@ -238,11 +238,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _check(args: argparse.Namespace) -> str | None:
-    for name in ("agents", "steps", "count"):
-        if getattr(args, name) < 1:
-            return f"--{name}: expected a positive integer, got {getattr(args, name)}"
-    if args.samples is not None and args.samples < 1:
-        return f"--samples: expected a positive integer, got {args.samples}"
+    problem = launch_problem(args, ("agents", "steps", "count"))
+    if problem:
+        return problem
     if not 0 <= args.at < args.steps:
         return f"--at: expected a tick in [0, {args.steps}) (--steps {args.steps}), got {args.at}"
     for name in ("freeze", "period"):
@@ -250,11 +248,6 @@ def _check(args: argparse.Namespace) -> str | None:
             return f"--{name}: expected a positive number of ms, got {getattr(args, name)}"
     if args.count > 1 and args.period <= args.freeze:
         return f"--period: expected more than --freeze ({args.freeze:g} ms) when --count > 1, got {args.period:g}"
-    for name in ("tick_timeout", "ready_timeout", "timeout", "interval"):
-        if not 0 < getattr(args, name) < float("inf"):
-            return f"--{name.replace('_', '-')}: expected a positive number of seconds, got {getattr(args, name)}"
-    if args.keep is not None and Path(args.keep).exists() and any(Path(args.keep).iterdir()):
-        return f"--keep: {args.keep} is not empty"
     return None
 
 
@@ -265,12 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if problem:
         print(f"rd2oc-swarm bench stall: error: {problem}", file=sys.stderr)
         return 2
-    with contextlib.ExitStack() as stack:
-        if args.keep:
-            base = Path(args.keep)
-            base.mkdir(parents=True, exist_ok=True)
-        else:
-            base = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rd2oc-bench-stall-")))
+    with run_folders(args.keep, "rd2oc-bench-stall-") as base:
         try:
             result = stall_bench(args, base)
         except BenchError as exc:

@@ -62,7 +62,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -961,8 +961,15 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _check(args: argparse.Namespace) -> str | None:
-    for name in ("lockstep_agents", "lockstep_steps", "realtime_agents", "realtime_steps", "repeat", "realtime_repeat"):
+def launch_problem(args: argparse.Namespace, counts: Sequence[str]) -> str | None:
+    """What is wrong with the options every launch benchmark has, or None.
+
+    ``counts``: the names of its options that must be positive integers;
+    besides them ``--samples`` (if given), the seconds options
+    (``--tick-timeout``, ``--ready-timeout``, ``--timeout``, ``--interval``)
+    and ``--keep`` (a folder that does not exist or is empty).
+    """
+    for name in counts:
         if getattr(args, name) < 1:
             return f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}"
     if args.samples is not None and args.samples < 1:
@@ -973,6 +980,23 @@ def _check(args: argparse.Namespace) -> str | None:
     if args.keep is not None and Path(args.keep).exists() and any(Path(args.keep).iterdir()):
         return f"--keep: {args.keep} is not empty"
     return None
+
+
+@contextlib.contextmanager
+def run_folders(keep: str | None, prefix: str) -> Iterator[Path]:
+    """The folder the runs go in: ``keep`` (made if missing, kept), or a temporary one removed afterwards."""
+    if keep:
+        base = Path(keep)
+        base.mkdir(parents=True, exist_ok=True)
+        yield base
+    else:
+        with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+            yield Path(tmp)
+
+
+def _check(args: argparse.Namespace) -> str | None:
+    return launch_problem(args, ("lockstep_agents", "lockstep_steps", "realtime_agents", "realtime_steps", "repeat",
+                                 "realtime_repeat"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -988,12 +1012,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     nice = AGENT_NICE if args.agent_nice is None else args.agent_nice
     result: dict[str, Any] = {"host": {"cpus": os.cpu_count(), "loadavg_before": load, "agent_nice": nice}}
     _, total0, steal0 = machine_cpu()
-    with contextlib.ExitStack() as stack:
-        if args.keep:
-            base = Path(args.keep)
-            base.mkdir(parents=True, exist_ok=True)
-        else:
-            base = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rd2oc-bench-swarm-")))
+    with run_folders(args.keep, "rd2oc-bench-swarm-") as base:
         try:
             if not args.skip_lockstep:
                 result["lockstep"] = lockstep_bench(args, base)

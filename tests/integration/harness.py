@@ -57,6 +57,34 @@ def run_pids(root: Path) -> dict[int, tuple[str, ...]]:
     return out
 
 
+def run_benchmark(args: list[str], runs: Path, timeout: float) -> tuple[int, str, str, dict[int, Any]]:
+    """``python ARGS`` (a benchmark writing its run folders under ``runs``) as a child in its own process group.
+
+    Returns ``(exit code, stdout, stderr, left)``: whatever happened, every
+    process named in the run folders' ``pids.json`` is first continued
+    (a benchmark killed while it held the swarm stopped must not leave it
+    so) and then ended by pid; ``left`` is what had to be ended.
+    """
+    from rd2oc_swarm.launcher import stop_foreign
+
+    proc = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env=child_env())
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        out, err = "", f"the benchmark ran past {timeout:g} s"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+        pids = run_pids(runs)
+        for pid, words in pids.items():
+            if pid_runs(pid, *words):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGCONT)
+        left = stop_foreign(pids, timeouts=(5.0, 3.0, 2.0))
+    return proc.returncode, out, err, left
+
 class Lines:
     """Collects a pipe's lines on a thread."""
 

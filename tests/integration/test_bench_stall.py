@@ -9,18 +9,11 @@ overrun), never on how many controls came late.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import subprocess
-import sys
 
 import pytest
 
-from rd2oc_swarm.launcher import child_env, stop_foreign
-
-from .harness import run_pids
+from .harness import run_benchmark
 
 AGENTS, STEPS, AT, FREEZE_MS = 3, 30, 8, 300
 
@@ -29,23 +22,10 @@ AGENTS, STEPS, AT, FREEZE_MS = 3, 30, 8, 300
 @pytest.mark.timeout(120)
 def test_a_stop_of_every_process_shows_as_one_long_tick_and_an_overrun(tmp_path):
     runs = tmp_path / "runs"
-    cmd = [sys.executable, "-m", "rd2oc_swarm.bench.stall", "--agents", str(AGENTS), "--steps", str(STEPS),
-           "--samples", "120", "--at", str(AT), "--freeze", str(FREEZE_MS), "--interval", "0.2", "--keep", str(runs),
-           "--json"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            env=child_env())
-    try:
-        out, err = proc.communicate(timeout=100)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-        pids = run_pids(runs)
-        for pid in pids:  # a benchmark killed mid-stop must not leave a stopped process behind
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGCONT)
-        left = stop_foreign(pids, timeouts=(5.0, 3.0, 2.0))
-    assert proc.returncode == 0, err[-3000:]
+    code, out, err, left = run_benchmark(
+        ["-m", "rd2oc_swarm.bench.stall", "--agents", str(AGENTS), "--steps", str(STEPS), "--samples", "120",
+         "--at", str(AT), "--freeze", str(FREEZE_MS), "--interval", "0.2", "--keep", str(runs), "--json"], runs, 100)
+    assert code == 0, err[-3000:]
     assert not left, f"processes left running: {left}"
     r = json.loads(out.strip().splitlines()[-1])
     assert (r["agents"], r["steps"], r["count"], r["freeze_ms"]) == (AGENTS, STEPS, 1, FREEZE_MS)

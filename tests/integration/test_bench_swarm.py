@@ -8,13 +8,7 @@ It checks the figures' consistency, never their size (no timed assertions).
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,10 +16,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from rd2oc_swarm.bench.swarm import format_table, main, percentiles
-from rd2oc_swarm.launcher import child_env, pid_runs, stop_foreign
+from rd2oc_swarm.launcher import pid_runs
 from rd2oc_swarm.scenario import named_scenario
 
-from .harness import run_pids
+from .harness import run_benchmark
 
 AGENTS, STEPS = 3, 20
 
@@ -72,19 +66,11 @@ def _check_launch(s: dict, agents: int, steps: int, probed: bool) -> None:
 @pytest.mark.timeout(180)
 def test_tiny_benchmark_prints_consistent_json(tmp_path):
     runs = tmp_path / "runs"
-    cmd = [sys.executable, "-m", "rd2oc_swarm.bench.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps",
-           str(STEPS), "--realtime-agents", str(AGENTS), "--realtime-steps", str(STEPS), "--samples", "120",
-           "--interval", "0.2", "--repeat", "1", "--realtime-repeat", "2", "--probe", "--keep", str(runs), "--json"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            env=child_env())
-    try:
-        out, err = proc.communicate(timeout=160)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-        left = stop_foreign(run_pids(runs), timeouts=(5.0, 3.0, 2.0))
-    assert proc.returncode == 0, err[-3000:]
+    code, out, err, left = run_benchmark(
+        ["-m", "rd2oc_swarm.bench.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps", str(STEPS),
+         "--realtime-agents", str(AGENTS), "--realtime-steps", str(STEPS), "--samples", "120", "--interval", "0.2",
+         "--repeat", "1", "--realtime-repeat", "2", "--probe", "--keep", str(runs), "--json"], runs, 160)  # fmt: skip
+    assert code == 0, err[-3000:]
     assert not left, f"processes left running: {left}"
     result = json.loads(out.strip().splitlines()[-1])
 
