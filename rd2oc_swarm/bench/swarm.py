@@ -762,6 +762,7 @@ def _run_brief(s: dict[str, Any]) -> dict[str, Any]:
         "misses": m["misses"],
         "ticks_with_miss_pct": m["ticks_with_miss_pct"],
         "first_missed_tick": m["missed_ticks"][0][0] if m["missed_ticks"] else None,
+        "missed_ticks": m["missed_ticks"],
         "latency_p50_ms": lat.get("p50"),
         "latency_p99_ms": lat.get("p99"),
         "steal_pct": steal,

@@ -98,6 +98,8 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
     assert rt["runs_meeting_goal"] == sum(v < rt["goal_missed_pct"] for v in shares)
     for b in rt["runs"]:
         assert b["starved"] == (b["steal_pct"] > 5.0)
+        assert sum(n for _, n in b["missed_ticks"]) == b["misses"]  # (a short run: fewer ticks with misses than listed)
+        assert b["first_missed_tick"] == (b["missed_ticks"][0][0] if b["missed_ticks"] else None)
         assert 0 <= b["latency_p50_ms"] <= b["latency_p99_ms"]
     assert rt["agent_goal_met_all_runs"] == all(b["agent_hwm_mb_max"] <= 60.0 for b in rt["runs"])
     assert rt["runs"][rt["median_run"]]["agent_hwm_mb_max"] == rt["memory"]["agents"]["hwm_mb"]["max"]
