@@ -544,30 +544,38 @@ class Ledger:
     # ---------------------------------------------------------------- rows
     def _row(self, q: int) -> int:
         row = self._rows.get(q)
-        if row is not None:
-            return row
-        n_rows = len(self._ids)
-        if n_rows == self._values.shape[0]:
-            values = np.zeros((2 * n_rows, self.n_samples))
-            stamps = np.zeros((2 * n_rows, self.n_samples), dtype=np.int64)
-            values[:n_rows] = self._values[:n_rows]
-            stamps[:n_rows] = self._stamps[:n_rows]
-            self._values, self._stamps = values, stamps
-        row = sum(1 for other in self._ids if other < q)
-        # Shift the rows of larger ids down by one (numpy copies overlapping slices safely).
-        self._values[row + 1 : n_rows + 1] = self._values[row:n_rows]
-        self._stamps[row + 1 : n_rows + 1] = self._stamps[row:n_rows]
-        self._values[row] = 0.0
-        self._stamps[row] = 0
-        self._ids.insert(row, q)
-        self._rows = {other: r for r, other in enumerate(self._ids)}
-        self._max_stamp[q] = 0
-        self._ranges[q] = []
-        self._versions[q] = 0
-        self._versions = {other: self._versions[other] for other in self._ids}
-        self._ids_arr = np.array(self._ids, dtype=np.int64)
-        self._ver_arr = np.array(list(self._versions.values()), dtype=np.int64)
+        if row is None:
+            self._add_rows([q])
+            row = self._rows[q]
         return row
+
+    def _add_rows(self, qs: Sequence[int]) -> None:
+        """Empty rows for the agents ``qs`` (distinct, none with a row yet), all at once; rows stay in agent-id order.
+
+        One copy of the rows and one rebuild of the indexes however many
+        agents come (the first inboxes of a run bring every neighbour at
+        once), the same ledger as adding them one by one.
+        """
+        old = self._ids
+        ids = sorted([*old, *qs])
+        capacity = self._values.shape[0]
+        while capacity < len(ids):
+            capacity *= 2
+        at = np.searchsorted(np.array(ids, dtype=np.int64), np.array(old, dtype=np.int64))  # old rows' new places
+        values = np.zeros((capacity, self.n_samples))
+        stamps = np.zeros((capacity, self.n_samples), dtype=np.int64)
+        values[at] = self._values[: len(old)]
+        stamps[at] = self._stamps[: len(old)]
+        self._values, self._stamps = values, stamps
+        self._ids = ids
+        self._rows = {other: r for r, other in enumerate(ids)}
+        for q in qs:
+            self._max_stamp[q] = 0
+            self._ranges[q] = []
+            self._versions[q] = 0
+        self._versions = {other: self._versions[other] for other in ids}
+        self._ids_arr = np.array(ids, dtype=np.int64)
+        self._ver_arr = np.array(list(self._versions.values()), dtype=np.int64)
 
     def _add_versions(self, q: int, lo: int, hi: int) -> None:
         """Union ``[lo, hi]`` into the versions known of ``q`` (a row for ``q`` exists)."""
@@ -1018,16 +1026,16 @@ class Ledger:
     def _merge_news(self, news: list[int], table: np.ndarray, part: Callable[[int], AgentDelta]) -> int:
         """Merge the agent entries ``news`` (columns of ``table``, in order; ``part(i)`` gives column ``i``'s)."""
         # In the given order, as merging one by one would (an earlier entry may make a later one old).
+        agents = table[0][news].tolist()
+        fresh = {q for q in agents if q not in self._rows}
+        if fresh:  # a row for each agent first heard of here, at once (held 0: a part at version 0 carries nothing)
+            self._add_rows(sorted(fresh))
         versions, ranges = self._versions, self._ranges
         parts: list[tuple[int, AgentDelta]] = []
-        for i, q, version in zip(news, table[0][news].tolist(), table[1][news].tolist()):
-            held = versions.get(q)
-            if held is not None and version <= held:
+        for i, q, version in zip(news, agents, table[1][news].tolist()):
+            if version <= versions[q]:
                 continue
             a = part(i)
-            if held is None:
-                self._row(q)
-                versions = self._versions
             since, complete = int(a.since), int(a.complete)
             if complete > since:
                 r = ranges[q]

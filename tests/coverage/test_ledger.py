@@ -778,3 +778,51 @@ def test_merge_many_validates_every_delta_before_merging_any():
     np.testing.assert_array_equal(a.belief(), np.ones(3))
     with pytest.raises(ProtocolError, match="for 4 samples"):
         a.merge_many([good, LedgerDelta(4, {})])
+
+
+def _internals(ledger: Ledger):
+    """The row layout and indexes behind a ledger (what ``_add_rows`` builds), comparable with ==."""
+    n = len(ledger._ids)
+    return (
+        list(ledger._ids),
+        dict(ledger._rows),
+        ledger._values[:n].tobytes(),
+        ledger._stamps[:n].tobytes(),
+        list(ledger._versions.items()),  # in agent-id order
+        ledger._ids_arr.tolist(),
+        ledger._ver_arr.tolist(),
+        dict(ledger._max_stamp),
+        {q: list(r) for q, r in ledger._ranges.items()},
+    )
+
+
+@SETTINGS
+@given(data=st.data())
+def test_rows_for_many_new_agents_at_once_equal_adding_them_one_by_one_in_any_order(data):
+    """The first inbox of a run brings every neighbour at once: one copy of the rows, the same ledger."""
+    n = data.draw(st.integers(1, 8), label="n")
+    beta0 = np.ones(n)
+    known = data.draw(st.lists(st.integers(0, 40), min_size=1, max_size=5, unique=True), label="known")
+    base = Ledger(known[0], beta0)  # agents with ids spread out, so that new ones fall between them
+    for q in known:
+        other = base if q == known[0] else Ledger(q, beta0)
+        for _ in range(data.draw(st.integers(0, 3))):
+            j = data.draw(st.integers(0, n - 1))
+            other.record([j], [data.draw(st.floats(0.01, 0.5))])
+        if other is not base:
+            base.merge(other.delta(None))
+    fresh = [q for q in data.draw(st.lists(st.integers(0, 40), unique=True, max_size=12), label="fresh")
+             if q not in base.known_agents]
+    batch, single = copy.deepcopy(base), copy.deepcopy(base)
+    if fresh:
+        batch._add_rows(sorted(fresh))
+    for q in data.draw(st.permutations(fresh), label="order"):
+        single._add_rows([q])
+    assert _internals(batch) == _internals(single)
+    assert batch.known_agents == tuple(sorted([*base.known_agents, *fresh]))
+    for q in base.known_agents:  # what base held, unchanged, under its agent's id
+        assert batch.consumed(q).tobytes() == base.consumed(q).tobytes()
+        assert batch.stamps(q).tobytes() == base.stamps(q).tobytes()
+        assert batch.versions()[q] == base.versions()[q]
+    assert all(batch.versions()[q] == 0 and not batch.consumed(q).any() for q in fresh)
+    assert batch.belief().tobytes() == base.belief().tobytes()
