@@ -143,6 +143,62 @@ class Journal:
     damaged: bool = False
 
 
+class JournalFollower:
+    """The records of a journal that is still being written, as they are completed.
+
+    Each :meth:`read` takes only the bytes added since the last one (at most
+    ``chunk`` of them; None: all there are) and returns the records they
+    complete; a record still being written comes with a later call. For the
+    readers that follow a running swarm (the finalizer's prefetch, ``bench
+    stall``); :func:`read_journal` reads a journal whole.
+
+    Parameters
+    ----------
+    run_dir : path
+        The run folder (its journal may not exist yet).
+    chunk : int or None
+        Most bytes one :meth:`read` takes.
+
+    Attributes
+    ----------
+    bytes_read : int
+        Bytes the last :meth:`read` took (0: nothing new).
+    """
+
+    def __init__(self, run_dir: str | Path, chunk: int | None = 1 << 20) -> None:
+        self.path = Path(run_dir) / JOURNAL
+        self._chunk = -1 if chunk is None else chunk
+        self._file: BinaryIO | None = None
+        self._unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=1 << 30)
+        self.bytes_read = 0
+
+    def read(self) -> list[Any] | None:
+        """The records completed since the last call (possibly none); None while there is no journal."""
+        if self._file is None:
+            try:
+                self._file = open(self.path, "rb")  # noqa: SIM115 -- kept open between calls, closed by close()
+            except FileNotFoundError:
+                self.bytes_read = 0
+                return None
+        data = self._file.read(self._chunk)
+        self.bytes_read = len(data)
+        if data:
+            self._unpacker.feed(data)
+        return list(self._unpacker)
+
+    def close(self) -> None:
+        """Close the journal file; idempotent."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> JournalFollower:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def read_journal(run_dir: str | Path) -> Journal:
     """Read ``<run_dir>/ticks.msgpack``.
 

@@ -26,7 +26,6 @@ import threading
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
 #: Bins prefetched per call (the thread checks whether to stop between calls).
@@ -95,22 +94,17 @@ class Prefetcher:
 
     def _follow(self) -> None:
         from rd2oc_swarm.coverage.metrics import GroundCost
-        from rd2oc_swarm.runlog import JOURNAL, unpack_array
+        from rd2oc_swarm.runlog import JournalFollower, unpack_array
         from rd2oc_swarm.scenario import parse_scenario
 
-        path = self.run_dir / JOURNAL
-        while not path.exists():
-            if self._stop.wait(POLL_S):
-                return
-        unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=1 << 30)
-        seen: np.ndarray | None = None
-        pending: list[int] = []
-        with open(path, "rb") as f:
+        with JournalFollower(self.run_dir) as journal:
+            while (records := journal.read()) is None:
+                if self._stop.wait(POLL_S):
+                    return
+            seen: np.ndarray | None = None
+            pending: list[int] = []
             while not self._stop.is_set():
-                chunk = f.read(1 << 20)
-                if chunk:
-                    unpacker.feed(chunk)
-                for record in unpacker:
+                for record in records:
                     kind = record.get("kind") if isinstance(record, dict) else None
                     if kind == "header" and self.ground is None:
                         scenario = parse_scenario(record["scenario"], origin="journal")
@@ -127,6 +121,6 @@ class Prefetcher:
                 if pending and not self._stop.is_set():
                     batch, pending = pending[:BATCH], pending[BATCH:]
                     self.bins_done += self.ground.prefetch(np.array(batch, dtype=np.intp))
-                elif not chunk:
+                elif not journal.bytes_read:
                     self._stop.wait(POLL_S)
-
+                records = journal.read()

@@ -32,12 +32,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from ..argtypes import niceness
 from ..launcher import pid_runs
-from ..runlog import JOURNAL
+from ..runlog import JournalFollower
 from .swarm import (BenchError, _pid_words, _scenario_args, launch_problem, miss_figures, percentiles, run_folders,
                     run_launch)
 
@@ -55,30 +54,17 @@ class TickCounter:
     """
 
     def __init__(self, run_dir: Path) -> None:
-        self._path = run_dir / JOURNAL
-        self._file: Any = None
-        self._unpacker = msgpack.Unpacker(raw=False)
+        self._journal = JournalFollower(run_dir, chunk=None)
         self.ticks = 0
 
     def count(self) -> int:
         """Tick records written so far (a record still being written is not counted)."""
-        if self._file is None:
-            try:
-                self._file = open(self._path, "rb")  # noqa: SIM115 -- kept open between calls, closed by close()
-            except FileNotFoundError:
-                return 0
-        data = self._file.read()
-        if data:
-            self._unpacker.feed(data)
-            for record in self._unpacker:
-                if isinstance(record, dict) and record.get("kind") == "tick":
-                    self.ticks += 1
+        records = self._journal.read() or []
+        self.ticks += sum(1 for r in records if isinstance(r, dict) and r.get("kind") == "tick")
         return self.ticks
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        self._journal.close()
 
 
 def _signal_all(pids: Sequence[int], sig: signal.Signals) -> None:

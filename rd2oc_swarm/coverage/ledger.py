@@ -535,20 +535,13 @@ class Ledger:
         self._belief = self._beta0.copy()
         self._last_delta_for: dict[int, int] = {}
         self._changes = 0
-        self._row(self.owner)
+        self._add_rows([self.owner])
 
     @property
     def beta0(self) -> np.ndarray:
         return self._beta0
 
     # ---------------------------------------------------------------- rows
-    def _row(self, q: int) -> int:
-        row = self._rows.get(q)
-        if row is None:
-            self._add_rows([q])
-            row = self._rows[q]
-        return row
-
     def _add_rows(self, qs: Sequence[int]) -> None:
         """Empty rows for the agents ``qs`` (distinct, none with a row yet), all at once; rows stay in agent-id order.
 
