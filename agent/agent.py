@@ -19,12 +19,12 @@ merge the inbox's deltas (increasing sender id), consume at ``x_k`` if
 ``k > 0``, plan ``u_k`` at ``(x_k, v_k)``, and publish the control with its
 outgoing delta. States that queued up while the agent was busy (or stopped)
 are merged in order and only the newest is planned for. A state that fails
-validation (:mod:`rd2oc_swarm.protocol`, a position off the manifold, a
+validation (:mod:`rd2oc_swarm.wire.protocol`, a position off the manifold, a
 velocity not tangent) or does not move time forward is dropped and counted.
 On the final state the agent consumes, answers, and exits 0.
 
 With ``--key-file FILE`` (its own key, or the swarm's master with a warning;
-:mod:`rd2oc_swarm.auth`) the agent signs its setup query and its controls,
+:mod:`rd2oc_swarm.wire.auth`) the agent signs its setup query and its controls,
 and accepts only states and setup replies signed with its key; every
 control reports how many states it rejected (``rejected``).
 
@@ -41,7 +41,7 @@ arguments or an unusable setup; 3 no world answered; 4 the world refused
 the id (killed in this run).
 
 This module imports neither scipy, matplotlib nor POT, and the agent turns
-zenoh's shared-memory transport off (:data:`rd2oc_swarm.launcher.NO_SHM`): the agent's memory
+zenoh's shared-memory transport off (:data:`rd2oc_swarm.wire.bus.NO_SHM`): the agent's memory
 budget is about 60 MB.
 """
 
@@ -60,15 +60,15 @@ from typing import Any
 
 import numpy as np
 
-from rd2oc_swarm import auth, bus, keys, protocol
 from rd2oc_swarm.argtypes import niceness
 from rd2oc_swarm.control.rd2oc import AgentController
 from rd2oc_swarm.coverage.inbox import Inbox
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
-from rd2oc_swarm.events import EventQueue
-from rd2oc_swarm.launcher import NO_SHM, quiet_gc
-from rd2oc_swarm.priority import lower_priority
+from rd2oc_swarm.runtime.events import EventQueue
+from rd2oc_swarm.runtime.processes import die_with_parent, lower_priority, quiet_gc
 from rd2oc_swarm.scenario import parse_scenario
+from rd2oc_swarm.wire import auth, bus, keys, protocol
+from rd2oc_swarm.wire.bus import NO_SHM
 
 #: Most state messages queued; beyond it new ones are dropped and counted.
 STATE_QUEUE = 10_000
@@ -387,6 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m agent`` / ``rd2oc-agent``; returns the exit code."""
+    die_with_parent()
     args = build_parser().parse_args(argv)
     args.zenoh_set = [*NO_SHM, *(args.zenoh_set or ())]  # the user's --zenoh-set comes last and wins
     try:

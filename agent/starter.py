@@ -1,7 +1,7 @@
 """The agent starter: one process that imports an agent's code once and forks each agent from it.
 
 ``python -m agent.starter`` (started by ``rd2oc-swarm launch``, see
-:class:`rd2oc_swarm.launcher.AgentStarter`)
+:class:`rd2oc_swarm.runtime.starter.AgentStarter`)
 
 A fresh interpreter per agent spends most of its start-up importing numpy,
 zenoh and this project. The starter imports :mod:`agent.agent` (and so
@@ -32,11 +32,11 @@ prints goes to its stderr).
   exits, then exits 0.
 
 Each child, before it runs the agent: its own session and process group
-(``os.setsid``, as :func:`rd2oc_swarm.launcher.spawn`'s
+(``os.setsid``, as :func:`rd2oc_swarm.runtime.processes.spawn`'s
 ``start_new_session``), stdin from ``/dev/null``, stdout and stderr
 appended to the log, the starter's pipes closed, the signal dispositions
 and mask the starter itself started with (what a fresh interpreter has), and
-the command line that :func:`rd2oc_swarm.launcher.agent_command` would have
+the command line that :func:`rd2oc_swarm.runtime.processes.agent_command` would have
 run (``setproctitle``), so ``ps`` and ``/proc/<pid>/cmdline`` show
 ``... -m agent --swarm S --id I ...``. It exits with ``main``'s return code
 (an exception: its traceback in the log, exit code 1).
@@ -62,7 +62,7 @@ _MASK = signal.pthread_sigmask(signal.SIG_BLOCK, [])
 import setproctitle  # noqa: E402
 
 import agent.agent  # noqa: E402  -- the whole point: imported once, before any fork
-from rd2oc_swarm.launcher import python_module  # noqa: E402
+from rd2oc_swarm.runtime.processes import LIFELINE_ENV, die_with_parent, python_module
 
 #: Seconds :func:`select.select` waits for a request before the starter looks for exited children.
 POLL_S = 0.05
@@ -279,7 +279,7 @@ def _read_comm() -> str:
 
 
 def _run_child(argv: list[str], log_fd: int, ready_w: int, pipes: Sequence[int], comm: str) -> None:
-    """The forked child: set itself up as :func:`rd2oc_swarm.launcher.spawn` would, run the agent, exit."""
+    """The forked child: set itself up as :func:`rd2oc_swarm.runtime.processes.spawn` would, run the agent, exit."""
     rc = 1
     try:
         os.setsid()
@@ -300,6 +300,7 @@ def _run_child(argv: list[str], log_fd: int, ready_w: int, pipes: Sequence[int],
         setproctitle.setproctitle(" ".join(cmd))
         setproctitle.setthreadtitle(comm)  # /proc/<pid>/comm as a spawned interpreter's, not the title's head
         sys.argv = [os.path.join(os.path.dirname(agent.agent.__file__), "__main__.py"), *argv]
+        os.environ[LIFELINE_ENV] = str(os.getppid())  # agent.agent.main arms it: the agent ends with the starter
         os.close(ready_w)
         ready_w = -1
         rc = agent.agent.main(argv)
@@ -325,6 +326,7 @@ def _run_child(argv: list[str], log_fd: int, ready_w: int, pipes: Sequence[int],
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m agent.starter``; returns the exit code (0 once stdin closed)."""
+    die_with_parent()
     if argv:
         print(f"rd2oc-starter: error: takes no arguments, got {' '.join(argv)}", file=sys.stderr)
         return 2

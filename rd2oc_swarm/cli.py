@@ -12,32 +12,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 
-def _bench(args: argparse.Namespace, rest: list[str]) -> int:
-    if args.what == "geometry":
-        from .bench import geometry
-
-        return geometry.main(rest)
-    if args.what == "step":
-        from .bench import step
-
-        return step.main(rest)
-    if args.what == "netns":
-        from .bench import netns
-
-        return netns.main(rest)
-    if args.what == "sim":
-        from .bench import sim
-
-        return sim.main(rest)
-    if args.what == "stall":
-        from .bench import stall
-
-        return stall.main(rest)
-    from .bench import swarm
-
-    return swarm.main(rest)
-
-
 def _experiment(args: argparse.Namespace, rest: list[str]) -> int:
     from . import experiments
 
@@ -45,15 +19,15 @@ def _experiment(args: argparse.Namespace, rest: list[str]) -> int:
 
 
 def _router(args: argparse.Namespace, rest: list[str]) -> int:
-    from . import router
+    from .runtime import router
 
     return router.run(args)
 
 
 def _keys(args: argparse.Namespace, rest: list[str]) -> int:
-    from . import auth
     from .errors import Rd2ocError
-    from .keys import validate_agent_id, validate_swarm
+    from .wire import auth
+    from .wire.keys import validate_agent_id, validate_swarm
 
     command = f"keys {args.action}"
     try:
@@ -128,9 +102,9 @@ class _Progress:
 
 
 def _simulate(args: argparse.Namespace, rest: list[str]) -> int:
+    from .argtypes import scenario_from_args
     from .errors import Rd2ocError
-    from .launcher import scenario_from_args
-    from .records import check_out_dir, write_run
+    from .runs.records import check_out_dir, write_run
     from .sim import run, run_arrays, run_metrics
 
     try:
@@ -151,9 +125,9 @@ def _simulate(args: argparse.Namespace, rest: list[str]) -> int:
 
 def _plot(args: argparse.Namespace, rest: list[str]) -> int:
     from .errors import Rd2ocError
-    from .plot import plot_trajectories
-    from .records import FIGURE
-    from .runlog import load_any
+    from .runs.plot import plot_trajectories
+    from .runs.records import FIGURE
+    from .runs.runlog import load_any
 
     try:
         metrics, arrays = load_any(args.run_dir)
@@ -172,10 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    from . import launcher, router, swarm_cli
+    from . import cli_swarm
+    from .argtypes import add_scenario_arguments
+    from .runtime import router
 
     sim = sub.add_parser("simulate", help="run the whole method in one process and record it")
-    launcher.add_scenario_arguments(sim)
+    add_scenario_arguments(sim)
     sim.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
     sim.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -184,10 +160,6 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="redraw a run folder's figure from its files")
     plot.add_argument("run_dir", metavar="DIR")
     plot.set_defaults(handler=_plot)
-
-    bench = sub.add_parser("bench", help="run a benchmark and print its figures (bench WHAT --help)", add_help=False)
-    bench.add_argument("what", choices=["geometry", "step", "sim", "swarm", "stall", "netns"], help="which benchmark")
-    bench.set_defaults(handler=_bench, passthrough=True)
 
     exp = sub.add_parser(
         "experiment", help="regenerate one of the paper's results (experiment NAME --help)", add_help=False
@@ -198,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     rt = sub.add_parser("router", help="run a zenoh router for swarms (a Python session in router mode)")
     router.add_arguments(rt)
     rt.set_defaults(handler=_router)
-    swarm_cli.add_swarm_commands(sub)
+    cli_swarm.add_swarm_commands(sub)
     _add_keys_command(sub)
     return parser
 

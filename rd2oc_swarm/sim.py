@@ -33,7 +33,12 @@ import numpy as np
 from .control.rd2oc import AgentController, alpha_for, update
 from .coverage.ledger import LedgerDelta
 from .coverage.progress import coverage_progress
-from .coverage.targets import Target, load_target, uniform_target, wrapped_gaussian_mixture
+from .coverage.targets import (
+    Target,
+    load_target,
+    uniform_target,
+    wrapped_gaussian_mixture,
+)
 from .errors import ConfigError
 from .manifolds.base import Manifold
 from .scenario import Scenario

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm import auth
-from rd2oc_swarm.auth import KeyFileError
+from rd2oc_swarm.wire import auth
+from rd2oc_swarm.wire.auth import KeyFileError
 
 MASTER = bytes(range(32))
 swarms = st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from rd2oc_swarm import bus
 from rd2oc_swarm.errors import ConfigError
+from rd2oc_swarm.wire import bus
 
 
 def get(conf, key: str):

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from rd2oc_swarm.events import EventQueue
+from rd2oc_swarm.runtime.events import EventQueue
 
 
 def test_events_come_out_in_order_and_beyond_the_limit_are_counted():

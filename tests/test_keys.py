@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rd2oc_swarm import keys as K
+from rd2oc_swarm.wire import keys as K
 from rd2oc_swarm.errors import ProtocolError
 
 swarms = st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True)

@@ -9,17 +9,16 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from rd2oc_swarm.cli_swarm import main
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.keys import MAX_AGENT_ID
-from rd2oc_swarm.launcher import (
+from rd2oc_swarm.runtime.options import (
     LaunchOptions,
     format_ids,
     parse_ids,
     parse_pieces,
-    router_command,
     router_listen,
 )
-from rd2oc_swarm.swarm_cli import main
+from rd2oc_swarm.wire.keys import MAX_AGENT_ID
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,7 +67,7 @@ def test_default_options_start_everything_on_loopback(tmp_path):
     opts.check()
     assert opts.ids == [0, 1, 2, 3]
     assert opts.client_connect == ["tcp/127.0.0.1:7447"]
-    assert opts.listen == [] and "--listen" in router_command(opts)
+    assert opts.listen == [] and "--listen" in opts.router_command()
 
 
 def test_a_share_connects_where_it_is_told(tmp_path):
@@ -78,7 +77,7 @@ def test_a_share_connects_where_it_is_told(tmp_path):
     opts = _opts(tmp_path, pieces={"router", "agents"}, listen=["tcp/0.0.0.0:9000"], router_connect=["tcp/10.0.0.1:7447"],
                  router_config="r.json5", zenoh_config="c.json5")  # fmt: skip
     assert opts.client_connect == ["tcp/127.0.0.1:9000"]
-    cmd = router_command(opts)
+    cmd = opts.router_command()
     assert cmd[cmd.index("--connect") + 1] == "tcp/10.0.0.1:7447" and cmd[cmd.index("--zenoh-config") + 1] == "r.json5"
     assert _opts(tmp_path, pieces={"world"}, connect=["tcp/h:1"]).ids == []
 
@@ -153,22 +152,28 @@ class _NoWorld:
         return iter(())
 
 
-def test_a_run_that_ended_before_the_first_status_reply_is_not_a_failure(tmp_path):
-    from rd2oc_swarm.launcher import _Stop, _wait_ready
+def _supervisor(opts, world, agents, errors):
+    from rd2oc_swarm.runtime.supervisor import Supervisor
 
+    sup = Supervisor(opts, err=errors.append)
+    sup.session, sup.world, sup.agents = _NoWorld(), world, agents
+    return sup
+
+
+def test_a_run_that_ended_before_the_first_status_reply_is_not_a_failure(tmp_path):
     errors: list[str] = []
     opts = _opts(tmp_path, ready_timeout=5.0)
     world = _Exited(10, 0)
-    assert _wait_ready(_NoWorld(), opts, world, {}, _Stop(), errors.append, set()) is None  # no run folder written
+    assert _supervisor(opts, world, {}, errors)._wait_ready() is None  # no run folder written
     assert "the world exited with code 0 before the swarm was ready" in errors[-1]
     (tmp_path / "metrics.json").write_text("{}")
-    done = _wait_ready(_NoWorld(), opts, world, {0: _Exited(11, 0)}, _Stop(), errors.append, set())
+    done = _supervisor(opts, world, {0: _Exited(11, 0)}, errors)._wait_ready()
     assert done is not None and done["phase"] == "finished" and len(errors) == 1
 
     share = _opts(tmp_path, pieces={"agents"}, connect=["tcp/h:1"], ready_timeout=5.0)
-    ended = _wait_ready(_NoWorld(), share, None, {0: _Exited(12, 0), 1: _Exited(13, 0)}, _Stop(), errors.append, set())
+    ended = _supervisor(share, None, {0: _Exited(12, 0), 1: _Exited(13, 0)}, errors)._wait_ready()
     assert ended is not None and ended["phase"] == "finished" and len(errors) == 1
-    failed = _wait_ready(_NoWorld(), share, None, {0: _Exited(12, 0), 1: _Exited(13, 3)}, _Stop(), errors.append, set())
+    failed = _supervisor(share, None, {0: _Exited(12, 0), 1: _Exited(13, 3)}, errors)._wait_ready()
     assert failed is None
     assert errors[1:] == ["launch: agent 1 (pid 13) exited with code 3 before joining; not restarted",
                           f"launch: every agent started here exited before the swarm was ready (see {tmp_path / 'logs'})"]

@@ -12,15 +12,13 @@ import time
 
 import pytest
 
-from rd2oc_swarm.launcher import (
+from rd2oc_swarm.argtypes import (
     add_scenario_arguments,
-    client_endpoint,
-    pid_runs,
     scenario_argv,
     scenario_from_args,
-    spawn,
-    stop_processes,
 )
+from rd2oc_swarm.runtime.options import client_endpoint
+from rd2oc_swarm.runtime.processes import pid_runs, spawn, stop_processes
 
 # SIGINT's default handler first: a test run started in the background (SIGINT ignored, and inherited) must not change it
 IGNORE = ("import signal, sys, time; signal.signal(signal.SIGINT, signal.default_int_handler); "
@@ -100,7 +98,9 @@ def test_a_router_endpoint_in_use_is_refused_before_anything_starts(tmp_path):
     """Two launches on one port: the second names the endpoint and starts no router, world or agent."""
     import socket
 
-    from rd2oc_swarm.launcher import LaunchOptions, free_tcp_endpoint, launch, tcp_endpoint_taken
+    from benchmarks.watch import free_tcp_endpoint
+    from rd2oc_swarm.runtime.options import LaunchOptions, tcp_endpoint_taken
+    from rd2oc_swarm.runtime.supervisor import launch
 
     ep = free_tcp_endpoint()
     host, port = ep[4:].rsplit(":", 1)

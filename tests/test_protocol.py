@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm import protocol as P
+from rd2oc_swarm.wire import protocol as P
 from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
 from rd2oc_swarm.errors import ProtocolError
 

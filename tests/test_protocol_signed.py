@@ -8,11 +8,21 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rd2oc_swarm import auth
-from rd2oc_swarm import protocol as P
+from rd2oc_swarm.wire import protocol as P
 from rd2oc_swarm.errors import ProtocolError
+from rd2oc_swarm.wire import auth
 
-from .test_protocol import FUZZ, SWARM, base_control, base_state, only_protocol_error, paths, replaced, same_control, wild
+from .test_protocol import (
+    FUZZ,
+    SWARM,
+    base_control,
+    base_state,
+    only_protocol_error,
+    paths,
+    replaced,
+    same_control,
+    wild,
+)
 
 MASTER = bytes(range(1, 33))
 RING = auth.Keyring(MASTER, SWARM)

@@ -11,8 +11,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.records import load_run
-from rd2oc_swarm.runlog import JOURNAL, JournalWriter, assemble, finalize, load_any, pack_array, read_journal, unpack_array
+from rd2oc_swarm.runs.records import load_run
+from rd2oc_swarm.runs.runlog import (
+    JOURNAL,
+    JournalWriter,
+    assemble,
+    finalize,
+    load_any,
+    pack_array,
+    read_journal,
+    unpack_array,
+)
 from rd2oc_swarm.sim import run, run_arrays, run_metrics
 
 from .world.helpers import drive, small
@@ -153,7 +162,7 @@ def test_a_run_cut_short_loads_and_plots(tmp_path):
     assert not metrics["complete"]
     assert 1 <= metrics["ticks"] < sc.steps + 1
     assert arrays["positions"].shape == (metrics["ticks"], 3, 3)
-    from rd2oc_swarm.plot import plot_trajectories
+    from rd2oc_swarm.runs.plot import plot_trajectories
 
     out = plot_trajectories(arrays, metrics, tmp_path / "cut.png")
     assert out.stat().st_size > 0

@@ -5,7 +5,12 @@ import copy
 import pytest
 
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.scenario import SCENARIOS, load_scenario, named_scenario, parse_scenario
+from rd2oc_swarm.scenario import (
+    SCENARIOS,
+    load_scenario,
+    named_scenario,
+    parse_scenario,
+)
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))

@@ -6,8 +6,8 @@ import argparse
 
 import pytest
 
-from rd2oc_swarm.launcher import free_tcp_endpoint
-from rd2oc_swarm.swarm_cli import add_swarm_commands, main
+from benchmarks.watch import free_tcp_endpoint
+from rd2oc_swarm.cli_swarm import add_swarm_commands, main
 
 
 def _parser():
@@ -63,7 +63,7 @@ def test_launch_refuses_a_run_folder_in_use(tmp_path, capsys):
 def test_launch_lowers_its_agents_priority_only_beside_a_world(pieces, given, want):
     from argparse import Namespace
 
-    from rd2oc_swarm.swarm_cli import _agent_args
+    from rd2oc_swarm.cli_swarm import _agent_args
 
     assert _agent_args(Namespace(world_timeout=None, agent_nice=given), frozenset(pieces)) == want
 

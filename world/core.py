@@ -54,7 +54,13 @@ from rd2oc_swarm.coverage.ledger import LedgerDelta
 from rd2oc_swarm.coverage.progress import coverage_progress
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import Scenario
-from rd2oc_swarm.sim import belief_from_rows, build_target, check_runnable, initial_states, neighbours
+from rd2oc_swarm.sim import (
+    belief_from_rows,
+    build_target,
+    check_runnable,
+    initial_states,
+    neighbours,
+)
 
 #: Index of the runtime-placement stream in ``default_rng([seed, SPAWN_STREAM, id])``.
 SPAWN_STREAM = 1

@@ -1,7 +1,7 @@
 """The world's finalizer: a child that writes the run folder's final files once the journal is closed.
 
 Writing ``metrics.json``, ``trajectory.npz`` and ``trajectories.png``
-(:func:`rd2oc_swarm.runlog.finalize`) needs POT, matplotlib and the metrics
+(:func:`rd2oc_swarm.runs.runlog.finalize`) needs POT, matplotlib and the metrics
 code, about 1.4 s of imports here. The world forks a :class:`Finalizer`
 before it opens its zenoh session (a fork of a process that holds a session
 hangs, ``shared/notes/zenoh.md``); the child lowers its priority to nice 19,
@@ -13,7 +13,7 @@ sends the child its extra metrics; the child writes the files and answers
 with the metrics, or with the error. If the child is gone or fails, the world
 writes the files itself (:meth:`Finalizer.finish` returns None).
 
-The child runs in a session of its own at nice 19 (:func:`rd2oc_swarm.priority.lower_priority`),
+The child runs in a session of its own at nice 19 (:func:`rd2oc_swarm.runtime.processes.lower_priority`),
 ignores SIGINT and SIGTERM (the world decides when the run ends) and exits
 when the world closes its pipe without a request (the world ended without
 finishing, or died). It never touches zenoh.
@@ -30,7 +30,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from rd2oc_swarm.priority import lower_priority
+from rd2oc_swarm.runtime.processes import lower_priority
 
 #: Nice value of the finalizer child: it uses only CPU that nothing else wants.
 FINALIZER_NICE = 19
@@ -39,10 +39,11 @@ STOP_WAIT_S = 2.0
 
 
 def _preload(figure: bool) -> None:
-    """Import what :func:`rd2oc_swarm.runlog.finalize` needs (matplotlib only for the figure)."""
+    """Import what :func:`rd2oc_swarm.runs.runlog.finalize` needs (matplotlib only for the figure)."""
     import ot  # noqa: F401 -- the exact transport of the W2 metric
 
-    from rd2oc_swarm import plot, runlog, sim  # noqa: F401
+    from rd2oc_swarm import sim  # noqa: F401
+    from rd2oc_swarm.runs import plot, runlog  # noqa: F401
     from rd2oc_swarm.coverage import metrics  # noqa: F401
 
     if figure:
@@ -66,7 +67,8 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     lower_priority(FINALIZER_NICE, new_session=True)
     try:
         # What the prefetch thread runs, imported here first: no two threads import at once.
-        from rd2oc_swarm import runlog, scenario  # noqa: F401
+        from rd2oc_swarm import scenario  # noqa: F401
+        from rd2oc_swarm.runs import runlog  # noqa: F401
         from rd2oc_swarm.coverage import metrics  # noqa: F401
 
         from .prefetch import Prefetcher
@@ -92,7 +94,7 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     print(f"rd2oc-world finalizer: W2 ground cost computed ahead for {prefetcher.bins_done} of the "
           f"{prefetcher.bins_seen} bins visited{ended}", file=sys.stderr, flush=True)
     from rd2oc_swarm.errors import Rd2ocError
-    from rd2oc_swarm.runlog import finalize
+    from rd2oc_swarm.runs.runlog import finalize
 
     try:
         metrics = finalize(run_dir, json.loads(raw), figure=figure, ground=ground)

@@ -94,7 +94,7 @@ class Prefetcher:
 
     def _follow(self) -> None:
         from rd2oc_swarm.coverage.metrics import GroundCost
-        from rd2oc_swarm.runlog import JournalFollower, unpack_array
+        from rd2oc_swarm.runs.runlog import JournalFollower, unpack_array
         from rd2oc_swarm.scenario import parse_scenario
 
         with JournalFollower(self.run_dir) as journal:

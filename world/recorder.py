@@ -1,7 +1,7 @@
 """The world's journal records: what one tick writes to ``ticks.msgpack``.
 
 The format itself (arrays, reading back, final files) is
-:mod:`rd2oc_swarm.runlog`; this module turns the world's objects into its
+:mod:`rd2oc_swarm.runs.runlog`; this module turns the world's objects into its
 records, so the journal can be built and checked without a network.
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from rd2oc_swarm.runlog import pack_array
+from rd2oc_swarm.runs.runlog import pack_array
 
 from .core import TickResult, WorldCore
 
@@ -34,7 +34,7 @@ def header_record(core: WorldCore, swarm: str, mode: str) -> dict[str, Any]:
 
 def tick_record(core: WorldCore, result: TickResult, events: list[dict[str, Any]], wall: float,
                 rejected_messages: int = 0, latency: list[float | None] | None = None) -> dict[str, Any]:
-    """One tick's record (see :mod:`rd2oc_swarm.runlog`).
+    """One tick's record (see :mod:`rd2oc_swarm.runs.runlog`).
 
     ``events`` gets a ``join`` event (with ``alpha`` and ``capacity``) for
     every agent whose first tick this is. ``latency``: per agent of

@@ -34,13 +34,13 @@ onto the tangent plane at the agent's new position; its delta goes into the
 agent's mirror but is not relayed, docs/swarm.md), and a tick the world
 itself could not finish in time (an overrun) shifts the next one.
 
-Every message received is validated (:mod:`rd2oc_swarm.protocol`); one that
+Every message received is validated (:mod:`rd2oc_swarm.wire.protocol`); one that
 fails is dropped and counted (``rejected_messages`` in the status). Callbacks
 only queue what arrives; all the world's state lives in the main thread.
 
 Signed messages
 ---------------
-With ``--key-file MASTER`` (the swarm's master key, :mod:`rd2oc_swarm.auth`)
+With ``--key-file MASTER`` (the swarm's master key, :mod:`rd2oc_swarm.wire.auth`)
 every message between the world and agent ``i`` is signed with agent
 ``i``'s key (docs/protocol.md, "Signed messages"): the world accepts only
 setup queries and controls whose MAC verifies with that key, signs every
@@ -65,25 +65,24 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from rd2oc_swarm import auth, bus, keys, protocol
+from rd2oc_swarm.argtypes import add_scenario_arguments, scenario_from_args, seconds
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
-from rd2oc_swarm.events import EventQueue
-from rd2oc_swarm.launcher import (
+from rd2oc_swarm.runs.runlog import JournalWriter, finalize
+from rd2oc_swarm.runtime.events import EventQueue
+from rd2oc_swarm.runtime.processes import (
     AGENT_NICE,
-    NO_SHM,
-    quiet_gc,
-    add_scenario_arguments,
     agent_command,
+    die_with_parent,
     pid_runs,
-    scenario_from_args,
-    seconds,
+    quiet_gc,
     signal_group,
     spawn,
     stop_processes,
     wait_all,
 )
-from rd2oc_swarm.runlog import JournalWriter, finalize
 from rd2oc_swarm.scenario import Scenario
+from rd2oc_swarm.wire import auth, bus, keys, protocol
+from rd2oc_swarm.wire.bus import NO_SHM
 
 from .core import Body, Control, TickResult, WorldCore
 from .finalizer import Finalizer
@@ -758,6 +757,7 @@ def _prepare_run_dir(out: str) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m world`` / ``rd2oc-world``; returns the exit code."""
+    die_with_parent()
     args = build_parser().parse_args(argv)
     user_set = list(args.zenoh_set or ())
     args.zenoh_set = [*NO_SHM, *user_set]  # the user's --zenoh-set comes last and wins

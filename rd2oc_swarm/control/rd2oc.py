@@ -142,7 +142,12 @@ from typing import Any
 
 import numpy as np
 
-from .._arrays import as_float_array, check_positive_int, check_positive_real, check_shape
+from .._arrays import (
+    as_float_array,
+    check_positive_int,
+    check_positive_real,
+    check_shape,
+)
 from ..coverage.inbox import Inbox
 from ..coverage.ledger import Ledger, LedgerDelta
 from ..errors import ConfigError, ProtocolError

@@ -12,7 +12,13 @@ from typing import TYPE_CHECKING, Any
 
 from .ledger import AgentDelta, Ledger, LedgerDelta
 from .progress import coverage_progress
-from .targets import Target, load_target, save_target, uniform_target, wrapped_gaussian_mixture
+from .targets import (
+    Target,
+    load_target,
+    save_target,
+    uniform_target,
+    wrapped_gaussian_mixture,
+)
 
 if TYPE_CHECKING:
     from .metrics import GroundCost, W2Result, w2, w2_result, w2_static

@@ -44,7 +44,14 @@ import numpy as np
 
 from .._clib import load
 from ..errors import ProtocolError
-from .ledger import MAX_ID, MAX_SAMPLES, MAX_VERSION, MAX_WIRE_AGENTS, AgentDelta, LedgerDelta
+from .ledger import (
+    MAX_ID,
+    MAX_SAMPLES,
+    MAX_VERSION,
+    MAX_WIRE_AGENTS,
+    AgentDelta,
+    LedgerDelta,
+)
 from .ledger import wire_array as _wire_array
 
 

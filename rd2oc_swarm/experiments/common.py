@@ -7,11 +7,11 @@ rest the same way for all of them:
 - options ``--quick`` (a small version, seconds), ``--seed S`` and
   ``--out DIR`` (default ``runs/experiment-<name>-<time>``), checked before
   any work starts: ``DIR`` must not exist or be empty
-  (:func:`rd2oc_swarm.records.check_out_dir`);
+  (:func:`rd2oc_swarm.runs.records.check_out_dir`);
 - the folder is built under a temporary name beside ``DIR`` and renamed into
   place at the end, so a failed or interrupted experiment leaves nothing
   half-written at ``DIR``; ``results.json`` is written with
-  :func:`rd2oc_swarm.records.write_json` (non-finite floats become ``null``).
+  :func:`rd2oc_swarm.runs.records.write_json` (non-finite floats become ``null``).
 
 The team loop :func:`closed_loop` is the simulator's tick
 (:func:`rd2oc_swarm.sim.run`) with three hooks, so that the ablation can swap
@@ -44,7 +44,7 @@ from ..coverage.progress import coverage_progress
 from ..coverage.targets import Target
 from ..errors import ConfigError, Rd2ocError
 from ..manifolds.base import Manifold
-from ..records import check_out_dir, write_json
+from ..runs.records import check_out_dir, write_json
 from ..scenario import Scenario, parse_scenario
 
 RESULTS = "results.json"

@@ -36,7 +36,14 @@ import numpy as np
 from ..control.lqr import bench as riccati_bench
 from ..control.rd2oc import alpha_for, bench_step
 from ..scenario import DEFAULT_SCENARIO, named_scenario
-from .common import add_common_arguments, loglog_fit, positive_int, pyplot, run_experiment, save_figure
+from .common import (
+    add_common_arguments,
+    loglog_fit,
+    positive_int,
+    pyplot,
+    run_experiment,
+    save_figure,
+)
 
 NAME = "timing"
 PAPER_RICCATI_MS = 0.49

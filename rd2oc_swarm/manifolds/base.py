@@ -26,7 +26,12 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from .._arrays import as_float_array, check_last_axis
-from ..errors import LogUnavailableError, NotTangentError, PointNotOnManifoldError, ShapeError
+from ..errors import (
+    LogUnavailableError,
+    NotTangentError,
+    PointNotOnManifoldError,
+    ShapeError,
+)
 
 #: Default tolerance of :meth:`Manifold.contains`, in length units: the
 #: distance off the manifold accepted as "on it".

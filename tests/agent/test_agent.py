@@ -16,9 +16,10 @@ from hypothesis import strategies as st
 
 import agent.agent as agent_module
 from agent.agent import AgentCore
-from rd2oc_swarm import protocol
+from benchmarks.watch import free_tcp_endpoint
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.launcher import child_env, free_tcp_endpoint, stop_processes
+from rd2oc_swarm.runtime.processes import child_env, stop_processes
+from rd2oc_swarm.wire import protocol
 from world.core import WorldCore
 
 from ..world.helpers import SWARM, setup_for, small, state_payload

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agent.agent import AgentCore, AgentProcess
-from rd2oc_swarm import auth, protocol
+from rd2oc_swarm.wire import auth, protocol
 from world.core import WorldCore
 
 from ..world.helpers import SWARM, setup_for, small, state_payload

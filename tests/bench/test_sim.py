@@ -1,4 +1,4 @@
-"""``rd2oc-swarm bench sim``: its rows are the simulator's own figures, and bad cases are usage errors."""
+"""``python -m benchmarks.sim``: its rows are the simulator's own figures, and bad cases are usage errors."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import json
 
 import pytest
 
+from benchmarks import sim as bench_sim
 from rd2oc_swarm import sim
-from rd2oc_swarm.bench import sim as bench_sim
 from rd2oc_swarm.scenario import named_scenario
 
 

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.bench.stall import AFTER_TICKS, TickCounter, main, stall_figures
-from rd2oc_swarm.runlog import JOURNAL
+from benchmarks.stall import AFTER_TICKS, TickCounter, main, stall_figures
+from rd2oc_swarm.runs.runlog import JOURNAL
 
 
 @settings(max_examples=60, deadline=None)
@@ -77,5 +77,5 @@ def test_stall_figures_without_misses_or_latency():
 def test_bad_arguments_exit_2_and_name_the_option(argv, match, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "rd2oc-swarm bench stall: error:" in err
+    assert "python -m benchmarks.stall: error:" in err
     assert re.search(match, err), err

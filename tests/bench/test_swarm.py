@@ -7,7 +7,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rd2oc_swarm.bench.swarm import MISSED_TICKS, format_table, machine_cpu, median_run, miss_figures
+from benchmarks.swarm import (
+    MISSED_TICKS,
+    format_table,
+    machine_cpu,
+    median_run,
+    miss_figures,
+)
 
 
 def _run(misses: np.ndarray) -> dict:

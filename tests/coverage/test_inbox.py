@@ -11,7 +11,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import rd2oc_swarm.coverage.inbox as inbox_module
-from rd2oc_swarm.coverage.inbox import _check_fast, _check_values, _structure, decode_inbox, inbox_from_wire, inbox_to_wire
+from rd2oc_swarm.coverage.inbox import (
+    _check_fast,
+    _check_values,
+    _structure,
+    decode_inbox,
+    inbox_from_wire,
+    inbox_to_wire,
+)
 from rd2oc_swarm.coverage.ledger import Ledger, LedgerDelta
 from rd2oc_swarm.errors import ProtocolError
 

@@ -5,7 +5,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.coverage import GroundCost, coverage_progress, uniform_target, w2, w2_result, w2_static
+from rd2oc_swarm.coverage import (
+    GroundCost,
+    coverage_progress,
+    uniform_target,
+    w2,
+    w2_result,
+    w2_static,
+)
 from rd2oc_swarm.coverage.metrics import w2_pair
 from rd2oc_swarm.errors import LogUnavailableError, ShapeError
 from rd2oc_swarm.manifolds import Euclidean, Sphere

@@ -5,8 +5,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.coverage import Target, load_target, save_target, uniform_target, wrapped_gaussian_mixture
-from rd2oc_swarm.errors import NonFiniteError, PointNotOnManifoldError, ShapeError, TargetFileError
+from rd2oc_swarm.coverage import (
+    Target,
+    load_target,
+    save_target,
+    uniform_target,
+    wrapped_gaussian_mixture,
+)
+from rd2oc_swarm.errors import (
+    NonFiniteError,
+    PointNotOnManifoldError,
+    ShapeError,
+    TargetFileError,
+)
 from rd2oc_swarm.manifolds import Euclidean, Sphere
 
 

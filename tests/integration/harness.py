@@ -21,14 +21,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from rd2oc_swarm import bus
-from rd2oc_swarm.launcher import AdminError, child_env, free_tcp_endpoint, pid_runs, query_status
+from benchmarks.watch import free_tcp_endpoint
+from rd2oc_swarm.runtime.admin import AdminError, query_status
+from rd2oc_swarm.runtime.processes import child_env, pid_runs
+from rd2oc_swarm.wire import bus
 
 _counter = itertools.count()
 
 
 def cli_module() -> str:
-    """``rd2oc_swarm.cli`` once it has the swarm commands, else ``rd2oc_swarm.swarm_cli``."""
+    """``rd2oc_swarm.cli`` once it has the swarm commands, else ``rd2oc_swarm.cli_swarm``."""
     import argparse
 
     from rd2oc_swarm import cli
@@ -36,7 +38,7 @@ def cli_module() -> str:
     for action in cli.build_parser()._actions:
         if isinstance(action, argparse._SubParsersAction) and "launch" in action.choices:
             return "rd2oc_swarm.cli"
-    return "rd2oc_swarm.swarm_cli"
+    return "rd2oc_swarm.cli_swarm"
 
 
 def swarm_name() -> str:
@@ -49,7 +51,7 @@ def run_pids(root: Path) -> dict[int, tuple[str, ...]]:
     for f in root.glob("*/pids.json"):
         with contextlib.suppress(OSError, ValueError):
             p = json.loads(f.read_text())
-            out[p["router"]] = ("rd2oc_swarm.router",)
+            out[p["router"]] = ("rd2oc_swarm.runtime.router",)
             out[p["world"]] = ("world",)
             out[p["launcher"]] = ("launch",)
             for i, pid in p["agents"].items():
@@ -65,7 +67,7 @@ def run_benchmark(args: list[str], runs: Path, timeout: float) -> tuple[int, str
     (a benchmark killed while it held the swarm stopped must not leave it
     so) and then ended by pid; ``left`` is what had to be ended.
     """
-    from rd2oc_swarm.launcher import stop_foreign
+    from rd2oc_swarm.runtime.processes import stop_foreign
 
     proc = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, env=child_env())
@@ -193,7 +195,7 @@ class Launched:
     def _remember_pids(self) -> None:
         with contextlib.suppress(OSError, ValueError):
             p = self.pids()
-            self.seen_pids[p["router"]] = ("rd2oc_swarm.router",)
+            self.seen_pids[p["router"]] = ("rd2oc_swarm.runtime.router",)
             self.seen_pids[p["world"]] = ("world",)
             for i, pid in p["agents"].items():
                 self.seen_pids[pid] = ("agent", "--id", str(i))

@@ -1,6 +1,6 @@
 """A swarm spread over network namespaces, for the tests: one namespace per "host".
 
-:func:`star` (a fixture body) makes a :class:`rd2oc_swarm.netns.Star` (the
+:func:`star` (a fixture body) makes a :class:`benchmarks.namespaces.Star` (the
 hub for the router and the world, leaves for agents) or skips the test with
 the reason namespaces cannot be made here (not root, no CAP_SYS_ADMIN, no
 ``ip``). :class:`HostSwarm` starts one ``rd2oc-swarm launch`` per namespace
@@ -30,9 +30,11 @@ from typing import Any
 
 import pytest
 
-from rd2oc_swarm.launcher import StatusWatcher, admin_request, child_env
-from rd2oc_swarm.netns import Star, remove_stale, unavailable_reason
-from rd2oc_swarm.protocol import encode_stop_request
+from benchmarks.namespaces import Star, remove_stale, unavailable_reason
+from benchmarks.watch import StatusWatcher
+from rd2oc_swarm.runtime.admin import admin_request
+from rd2oc_swarm.runtime.processes import child_env
+from rd2oc_swarm.wire.protocol import encode_stop_request
 
 from .harness import Lines, swarm_name, wait_until
 

@@ -1,4 +1,4 @@
-"""``rd2oc-swarm bench netns``: a tiny configuration end to end, its JSON, nothing left behind.
+"""``python -m benchmarks.netns``: a tiny configuration end to end, its JSON, nothing left behind.
 
 The benchmark runs as a child in its own process group; its figures are
 checked for consistency, never for size (no timed assertions).
@@ -15,9 +15,9 @@ import sys
 
 import pytest
 
-from rd2oc_swarm.bench import netns as bench
-from rd2oc_swarm.launcher import child_env
-from rd2oc_swarm.netns import ip, unavailable_reason
+from benchmarks import netns as bench
+from benchmarks.namespaces import ip, unavailable_reason
+from rd2oc_swarm.runtime.processes import child_env
 
 pytestmark = pytest.mark.integration
 
@@ -29,7 +29,7 @@ def test_tiny_bench_prints_consistent_figures_and_cleans_up():
     reason = unavailable_reason()
     if reason is not None:
         pytest.skip(reason)
-    cmd = [sys.executable, "-m", "rd2oc_swarm.bench.netns", "--agents", str(AGENTS), "--steps", str(STEPS),
+    cmd = [sys.executable, "-m", "benchmarks.netns", "--agents", str(AGENTS), "--steps", str(STEPS),
            "--samples", "60", "--startup-agents", str(AGENTS), "--delay-ms", "1", "--json"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env=child_env())  # fmt: skip

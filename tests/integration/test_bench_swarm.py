@@ -1,4 +1,4 @@
-"""``rd2oc-swarm bench swarm``: a tiny configuration end to end, its JSON, nothing left running.
+"""``python -m benchmarks.swarm``: a tiny configuration end to end, its JSON, nothing left running.
 
 The smoke test runs the real benchmark (3 agents x 20 ticks, lockstep and
 realtime) as a child in its own process group; whatever happens, every
@@ -15,8 +15,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rd2oc_swarm.bench.swarm import format_table, main, percentiles
-from rd2oc_swarm.launcher import pid_runs
+from benchmarks.swarm import format_table, main, percentiles
+from rd2oc_swarm.runtime.processes import pid_runs
 from rd2oc_swarm.scenario import named_scenario
 
 from .harness import run_benchmark
@@ -57,7 +57,7 @@ def _check_launch(s: dict, agents: int, steps: int, probed: bool) -> None:
     for role in ("world", "router", "launcher"):
         assert 0 < mem[role]["rss_mb"] <= mem[role]["hwm_mb"]
     assert s["leftover_pids"] == []
-    words = {s["pids"]["router"]: ("rd2oc_swarm.router",), s["pids"]["world"]: ("world",)}
+    words = {s["pids"]["router"]: ("rd2oc_swarm.runtime.router",), s["pids"]["world"]: ("world",)}
     words.update({pid: ("agent", "--id", i) for i, pid in s["pids"]["agents"].items()})
     assert not [pid for pid, w in words.items() if pid_runs(pid, *w)]
 
@@ -67,7 +67,7 @@ def _check_launch(s: dict, agents: int, steps: int, probed: bool) -> None:
 def test_tiny_benchmark_prints_consistent_json(tmp_path):
     runs = tmp_path / "runs"
     code, out, err, left = run_benchmark(
-        ["-m", "rd2oc_swarm.bench.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps", str(STEPS),
+        ["-m", "benchmarks.swarm", "--lockstep-agents", str(AGENTS), "--lockstep-steps", str(STEPS),
          "--realtime-agents", str(AGENTS), "--realtime-steps", str(STEPS), "--samples", "120", "--interval", "0.2",
          "--repeat", "1", "--realtime-repeat", "2", "--probe", "--keep", str(runs), "--json"], runs, 160)  # fmt: skip
     assert code == 0, err[-3000:]

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from rd2oc_swarm.launcher import child_env, free_tcp_endpoint, pid_runs
+from benchmarks.watch import free_tcp_endpoint
+from rd2oc_swarm.runtime.processes import child_env, pid_runs
 
 pytestmark = pytest.mark.integration
 

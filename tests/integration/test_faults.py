@@ -10,22 +10,21 @@ import msgpack
 import numpy as np
 import pytest
 
-from rd2oc_swarm import bus, keys, protocol
-from rd2oc_swarm.launcher import (
-    AdminError,
+from benchmarks.watch import free_tcp_endpoint
+from rd2oc_swarm.runs.plot import plot_trajectories
+from rd2oc_swarm.runs.records import load_run
+from rd2oc_swarm.runs.runlog import load_any
+from rd2oc_swarm.runtime.admin import AdminError, query_status
+from rd2oc_swarm.runtime.processes import (
     agent_command,
-    free_tcp_endpoint,
     python_module,
-    query_status,
     spawn,
     stop_processes,
 )
-from rd2oc_swarm.plot import plot_trajectories
-from rd2oc_swarm.records import load_run
-from rd2oc_swarm.router import READY_PREFIX
-from rd2oc_swarm.runlog import load_any
+from rd2oc_swarm.runtime.router import READY_PREFIX
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
+from rd2oc_swarm.wire import bus, keys, protocol
 
 from .harness import Launched, swarm_name, wait_until
 
@@ -101,7 +100,7 @@ def test_garbage_on_every_key_is_counted_and_moves_nothing(tmp_path):
 def test_agents_exit_cleanly_when_the_world_is_killed_and_the_cut_run_plots(tmp_path):
     ep, swarm, run_dir = free_tcp_endpoint(), swarm_name(), tmp_path / "run"
     logs = tmp_path / "logs"
-    router = spawn(python_module("rd2oc_swarm.router", "--listen", ep), logs / "router.log")
+    router = spawn(python_module("rd2oc_swarm.runtime.router", "--listen", ep), logs / "router.log")
     procs = [router]
     try:
         wait_until(lambda: router.poll() is None and READY_PREFIX.encode() in (logs / "router.log").read_bytes(), 30,

@@ -11,9 +11,11 @@ import sys
 
 import pytest
 
-from rd2oc_swarm import bus
-from rd2oc_swarm.launcher import AdminError, admin_request, child_env, free_tcp_endpoint, pid_runs, query_status
-from rd2oc_swarm.protocol import encode_stop_request
+from benchmarks.watch import free_tcp_endpoint
+from rd2oc_swarm.runtime.admin import AdminError, admin_request, query_status
+from rd2oc_swarm.runtime.processes import child_env, pid_runs
+from rd2oc_swarm.wire import bus
+from rd2oc_swarm.wire.protocol import encode_stop_request
 
 from .harness import Lines, swarm_name, wait_until
 
@@ -101,7 +103,7 @@ def _kill_left(tmp_path) -> None:
     for f in tmp_path.glob("*/pids.json"):
         with contextlib.suppress(OSError, ValueError):
             pids = json.loads(f.read_text())
-            words = {pids["router"]: ("rd2oc_swarm.router",), pids["world"]: ("world",),
+            words = {pids["router"]: ("rd2oc_swarm.runtime.router",), pids["world"]: ("world",),
                      **{pid: ("agent", "--id", i) for i, pid in pids["agents"].items()}}  # fmt: skip
             for pid, w in words.items():
                 if pid is not None and pid_runs(pid, *w):

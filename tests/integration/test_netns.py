@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-from rd2oc_swarm.records import load_run
+from rd2oc_swarm.runs.records import load_run
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
 
@@ -108,7 +108,7 @@ def test_cut_link_stalls_that_hosts_agents_and_they_rejoin(swarm_over, hosts):
 def test_star_ends_what_runs_inside_and_removes_its_namespaces():
     import subprocess
 
-    from rd2oc_swarm.netns import Star, ip, remove_stale, unavailable_reason
+    from benchmarks.namespaces import Star, ip, remove_stale, unavailable_reason
 
     reason = unavailable_reason()
     if reason is not None:

@@ -13,18 +13,18 @@ import time
 import pytest
 import zenoh
 
-from rd2oc_swarm.bus import open_session, zenoh_config
-from rd2oc_swarm.router import READY_PREFIX
+from rd2oc_swarm.runtime.router import READY_PREFIX
+from rd2oc_swarm.wire.bus import open_session, zenoh_config
 
 READY_TIMEOUT_S = 20.0
 MESSAGE_TIMEOUT_S = 10.0
 
 
 def start_router(*args: str) -> tuple[subprocess.Popen, queue.Queue]:
-    """Start ``python -m rd2oc_swarm.router`` in its own process group; its stdout lines go to a queue."""
+    """Start ``python -m rd2oc_swarm.runtime.router`` in its own process group; its stdout lines go to a queue."""
     env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rd2oc_swarm.router", *args],
+        [sys.executable, "-m", "rd2oc_swarm.runtime.router", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

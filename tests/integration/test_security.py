@@ -20,14 +20,16 @@ import msgpack
 import numpy as np
 import pytest
 
-from rd2oc_swarm import auth, bus, keys, protocol
+from benchmarks.watch import free_tcp_endpoint
 from rd2oc_swarm.coverage.ledger import LedgerDelta
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.launcher import AdminError, free_tcp_endpoint, python_module, query_status, spawn, stop_processes
-from rd2oc_swarm.records import load_run
-from rd2oc_swarm.router import READY_PREFIX
+from rd2oc_swarm.runs.records import load_run
+from rd2oc_swarm.runtime.admin import AdminError, query_status
+from rd2oc_swarm.runtime.processes import python_module, spawn, stop_processes
+from rd2oc_swarm.runtime.router import READY_PREFIX
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
+from rd2oc_swarm.wire import auth, bus, keys, protocol
 
 from .harness import Launched, cli_module, swarm_name, wait_until
 
@@ -51,7 +53,7 @@ class SecureRouter:
         self.endpoint = "tls/" + free_tcp_endpoint().split("/", 1)[1]
         self.log = tmp_path / "logs" / "router.log"
         self.proc = spawn(python_module(
-            "rd2oc_swarm.router", "--zenoh-config", str(DEPLOY / "router.json5"), "--listen", self.endpoint,
+            "rd2oc_swarm.runtime.router", "--zenoh-config", str(DEPLOY / "router.json5"), "--listen", self.endpoint,
             *self._set("transport/link/tls/root_ca_certificate", self.tls / "ca.pem"),
             *self._set("transport/link/tls/listen_private_key", self.tls / "router.key"),
             *self._set("transport/link/tls/listen_certificate", self.tls / "router.pem"),

@@ -23,16 +23,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from rd2oc_swarm.launcher import (
-    AgentStarter,
-    ForkedAgent,
+from benchmarks.watch import free_tcp_endpoint
+from rd2oc_swarm.runs.records import load_run
+from rd2oc_swarm.runtime.processes import (
     child_env,
-    free_tcp_endpoint,
     pid_runs,
     python_module,
     signal_group,
 )
-from rd2oc_swarm.records import load_run
+from rd2oc_swarm.runtime.starter import AgentStarter, ForkedAgent
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
 
@@ -208,17 +207,13 @@ def test_a_starter_that_fails_is_reported_not_ready(tmp_path):
 
 # ------------------------------------------------------------------ through launch
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("start", ["fork", "exec"])
-def test_launch_reproduces_simulate_either_way_and_leaves_no_starter(launched, start):
+def test_launch_reproduces_simulate_and_leaves_no_starter(launched):
     sw = launched("--scenario", "paper", "--agents", "4", "--samples", "120", "--steps", "30", "--seed", "0",
-                  "--lockstep", "--tick-timeout", "20", "--no-plot", "--agent-start", start)
+                  "--lockstep", "--tick-timeout", "20", "--no-plot")
     assert sw.wait_exit(100) == 0, sw.err.text() + sw.logs()
     starter = sw.pids()["starter"]
-    if start == "exec":
-        assert starter is None and not (sw.run_dir / "logs" / "starter.log").exists()
-    else:
-        assert starter and not pid_runs(starter, "agent.starter")
-        assert not sw.err.text(), sw.err.text()  # no warning: the agents were forked
+    assert starter and not pid_runs(starter, "agent.starter")
+    assert not sw.err.text(), sw.err.text()
     metrics, arrays = load_run(sw.run_dir)
     ref = run(named_scenario("paper").with_overrides(agents=4, samples=120, steps=30, seed=0))
     assert metrics["misses"] == 0, "a tick timed out: not a fault-free run"
@@ -226,18 +221,16 @@ def test_launch_reproduces_simulate_either_way_and_leaves_no_starter(launched, s
 
 
 @pytest.mark.timeout(120)
-def test_launch_falls_back_to_exec_when_the_starter_cannot_start(launched, tmp_path, monkeypatch):
+def test_launch_fails_cleanly_when_the_starter_cannot_start(launched, tmp_path, monkeypatch):
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "setproctitle.py").write_text("raise ImportError('setproctitle is broken on purpose')\n")
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(broken), *filter(None, [os.environ.get("PYTHONPATH")])]))
     sw = launched("--scenario", "sphere", "--agents", "3", "--samples", "60", "--steps", "20", "--no-plot")
-    assert sw.wait_exit(100) == 0, sw.err.text() + sw.logs()
-    assert sw.err.has(lambda x: "warning: the agent starter" in x and "exited: exit code 1" in x
-                      and x.endswith("starting the agents with exec")), sw.err.text()
+    assert sw.wait_exit(100) == 1, sw.err.text() + sw.logs()
+    assert sw.err.has(lambda x: "the agent starter" in x and "exited: exit code 1" in x), sw.err.text()
     assert "setproctitle is broken on purpose" in (sw.run_dir / "logs" / "starter.log").read_text()
-    metrics = json.loads((sw.run_dir / "metrics.json").read_text())
-    assert metrics["complete"] and metrics["ids"] == [0, 1, 2]
+    assert not sw.running()
 
 
 @pytest.mark.timeout(120)
@@ -258,12 +251,3 @@ def test_launch_forks_agents_and_ends_the_run_when_the_starter_is_killed(launche
     assert not sw.running()
     assert not [pid for i, pid in pids["agents"].items() if pid_runs(pid, "agent", "--id", i)]
     assert (sw.run_dir / "metrics.json").is_file()  # the world still ran its final tick and wrote the run folder
-
-
-@pytest.mark.timeout(30)
-def test_launch_refuses_an_unknown_agent_start(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "rd2oc_swarm.cli", "launch", "--agent-start", "spawn",
-                           "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=25, env=child_env())
-    assert done.returncode == 2
-    assert "--agent-start: invalid choice: 'spawn'" in done.stderr
-    assert not (tmp_path / "run").exists()

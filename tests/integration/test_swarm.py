@@ -14,8 +14,8 @@ import signal
 import numpy as np
 import pytest
 
-from rd2oc_swarm.records import load_run
-from rd2oc_swarm.runlog import read_journal
+from rd2oc_swarm.runs.records import load_run
+from rd2oc_swarm.runs.runlog import read_journal
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
 

@@ -15,7 +15,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.errors import LogUnavailableError, NonFiniteError, NotTangentError, PointNotOnManifoldError, ShapeError
+from rd2oc_swarm.errors import (
+    LogUnavailableError,
+    NonFiniteError,
+    NotTangentError,
+    PointNotOnManifoldError,
+    ShapeError,
+)
 from rd2oc_swarm.manifolds import Ellipsoid, Euclidean, Sphere
 from rd2oc_swarm.manifolds.base import POINT_ATOL, TANGENT_ATOL
 

@@ -5,7 +5,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.errors import LogUnavailableError, ManifoldError, NotTangentError, PointNotOnManifoldError
+from rd2oc_swarm.errors import (
+    LogUnavailableError,
+    ManifoldError,
+    NotTangentError,
+    PointNotOnManifoldError,
+)
 from rd2oc_swarm.manifolds import Sphere
 
 

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from agent.agent import AgentCore
-from rd2oc_swarm import protocol
-from rd2oc_swarm.runlog import JournalWriter
+from rd2oc_swarm.runs.runlog import JournalWriter
 from rd2oc_swarm.scenario import Scenario, named_scenario
+from rd2oc_swarm.wire import protocol
 from world.core import Control, TickResult, WorldCore
 from world.recorder import end_record, header_record, tick_record
 

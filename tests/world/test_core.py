@@ -124,8 +124,8 @@ def test_place_refuses_a_point_of_the_wrong_dimension():
 def test_a_relayed_delta_flattened_once_encodes_as_a_fresh_one(name):
     """The world relays one delta to many receivers; the arrays kept on it after the first encoding
     give the bytes a fresh copy of the delta gives."""
-    from rd2oc_swarm import protocol
-    from rd2oc_swarm.protocol import InboxEntry
+    from rd2oc_swarm.wire import protocol
+    from rd2oc_swarm.wire.protocol import InboxEntry
 
     sc = small(name, agents=5, samples=60, steps=6, seed=3)
     core, _, agents = drive(sc)

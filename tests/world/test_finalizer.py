@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from rd2oc_swarm.records import METRICS, TRAJECTORY
-from rd2oc_swarm.runlog import finalize
+from rd2oc_swarm.runs.records import METRICS, TRAJECTORY
+from rd2oc_swarm.runs.runlog import finalize
 from world.finalizer import Finalizer
 
 from .helpers import drive, small

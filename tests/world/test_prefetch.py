@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rd2oc_swarm.coverage.metrics import GroundCost
-from rd2oc_swarm.runlog import JOURNAL, assemble, finalize, read_journal
+from rd2oc_swarm.runs.runlog import JOURNAL, assemble, finalize, read_journal
 from world.prefetch import Prefetcher, idle_policy_for_this_thread
 
 from .helpers import drive, small

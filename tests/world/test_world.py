@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm import keys, protocol
-from rd2oc_swarm.coverage.ledger import LedgerDelta
 import world.world as world_module
+from rd2oc_swarm.coverage.ledger import LedgerDelta
+from rd2oc_swarm.wire import keys, protocol
 from world.world import World
 
 from .helpers import small
@@ -128,7 +128,7 @@ def test_controls_are_checked_against_what_the_world_knows(world):
 def test_each_on_time_control_records_its_latency_into_the_journal(world):
     """Latency: from the world's put of an agent's state to its control's arrival (the zenoh
     callback's timestamp); none for an agent whose control missed the tick."""
-    from rd2oc_swarm.runlog import assemble, read_journal
+    from rd2oc_swarm.runs.runlog import assemble, read_journal
 
     for i in (0, 1):
         _setup(world, i)

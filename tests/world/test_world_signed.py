@@ -9,8 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from rd2oc_swarm import auth, keys, protocol
 from rd2oc_swarm.coverage.ledger import LedgerDelta
+from rd2oc_swarm.wire import auth, keys, protocol
 from world import world as world_module
 from world.world import World
 

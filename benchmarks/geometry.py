@@ -1,4 +1,4 @@
-"""Benchmark of the ellipsoid geometry: ``rd2oc-swarm bench geometry``.
+"""Benchmark of the ellipsoid geometry: ``python -m benchmarks.geometry``.
 
 Prints microseconds per point of :class:`~rd2oc_swarm.manifolds.ellipsoid.Ellipsoid`'s
 ``log``, ``exp``, ``transport`` (``x, y, w``: a log and a transport) and
@@ -15,7 +15,7 @@ Pairs: ``x`` area-uniform, ``y = Exp_x(v)`` with ``|v|`` uniform in
 ``--repeat`` runs (wall clock), so other load on the machine only ever makes
 figures worse.
 
-Also runs as ``python -m rd2oc_swarm.bench.geometry``.
+Also runs as ``python -m benchmarks.geometry``.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ print(dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="rd2oc-swarm bench geometry",
+        prog="python -m benchmarks.geometry",
         description="Time Ellipsoid log/exp/transport against geographiclib; cold import time.",
     )
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead of a table")
@@ -211,7 +211,7 @@ def _print_table(result: dict) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the benchmark; ``argv`` as after ``rd2oc-swarm bench geometry``. Returns 0."""
+    """Run the benchmark; ``argv`` as after ``python -m benchmarks.geometry``. Returns 0."""
     p = _parser()
     args = p.parse_args(list(argv) if argv is not None else None)
     if args.repeat < 1:

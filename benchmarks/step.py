@@ -1,4 +1,4 @@
-"""``rd2oc-swarm bench step``: one agent's whole step on the default scenario.
+"""``python -m benchmarks.step``: one agent's whole step on the default scenario.
 
 Prints the median time of one agent's step (Stage A with every Log it needs,
 the LQR with cached gains, the paper's update, Stage B) beside one solve of
@@ -13,14 +13,14 @@ import json
 import sys
 from collections.abc import Sequence
 
-from ..control.lqr import bench as riccati_bench
-from ..control.rd2oc import alpha_for, bench_step
-from ..scenario import DEFAULT_SCENARIO, named_scenario
+from rd2oc_swarm.control.lqr import bench as riccati_bench
+from rd2oc_swarm.control.rd2oc import alpha_for, bench_step
+from rd2oc_swarm.scenario import DEFAULT_SCENARIO, named_scenario
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit code."""
-    parser = argparse.ArgumentParser(prog="rd2oc-swarm bench step", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.step", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME", help="scenario whose parameters to use")
     parser.add_argument("--repeats", type=int, default=2000, metavar="N", help="steps timed (default 2000)")
     parser.add_argument("--samples", type=int, default=None, metavar="N", help="override the scenario's sample count")
@@ -29,7 +29,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         sc = named_scenario(args.scenario)
     except ValueError as exc:
-        print(f"rd2oc-swarm bench step: error: {exc}", file=sys.stderr)
+        print(f"python -m benchmarks.step: error: {exc}", file=sys.stderr)
         return 2
     manifold = sc.build_manifold()
     samples = args.samples or sc.target.get("samples", 1000)

@@ -1,4 +1,4 @@
-"""``rd2oc-swarm bench sim``: how the in-process simulator and its metrics grow with agents and samples.
+"""``python -m benchmarks.sim``: how the in-process simulator and its metrics grow with agents and samples.
 
 For each ``(agents, samples)`` pair (default: 4, 8, 16, 32 agents at the
 scenario's samples, then 8 agents at 400, 1600 and 3200 samples) it runs
@@ -7,7 +7,7 @@ scenario's samples, then 8 agents at 400, 1600 and 3200 samples) it runs
 optimal transport) separately; it prints the ticks run, coverage progress,
 W2 against W2 of agents left at their starts, the method's time per agent
 and tick, and the mean ledger entries per delta. ``--json`` prints one JSON
-line. Also runs as ``python -m rd2oc_swarm.bench.sim``.
+line. Also runs as ``python -m benchmarks.sim``.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import sys
 import time
 from collections.abc import Sequence
 
-from ..errors import ConfigError
-from ..scenario import DEFAULT_SCENARIO, named_scenario
+from rd2oc_swarm.errors import ConfigError
+from rd2oc_swarm.scenario import DEFAULT_SCENARIO, named_scenario
 
 DEFAULT_CASES = ((4, None), (8, None), (16, None), (32, None), (8, 400), (8, 1600), (8, 3200))
 
@@ -37,7 +37,7 @@ def _case(text: str) -> tuple[int, int | None]:
 
 def measure(scenario_name: str, agents: int, samples: int | None, seed: int) -> dict:
     """One row: run the scenario in process, then its metrics, each timed."""
-    from ..sim import run, run_metrics
+    from rd2oc_swarm.sim import run, run_metrics
 
     sc = named_scenario(scenario_name).with_overrides(agents=agents, samples=samples, seed=seed)
     t0 = time.perf_counter()
@@ -62,7 +62,7 @@ def measure(scenario_name: str, agents: int, samples: int | None, seed: int) -> 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit code."""
-    parser = argparse.ArgumentParser(prog="rd2oc-swarm bench sim", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.sim", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME", help="named scenario (default paper)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
     parser.add_argument("--case", type=_case, action="append", metavar="AxS",
@@ -73,7 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         named_scenario(args.scenario)
         rows = [measure(args.scenario, a, s, args.seed) for a, s in (args.case or DEFAULT_CASES)]
     except (ConfigError, ValueError) as exc:
-        print(f"rd2oc-swarm bench sim: error: {exc}", file=sys.stderr)
+        print(f"python -m benchmarks.sim: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps({"scenario": args.scenario, "seed": args.seed, "rows": rows}))

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import re
 
-from .errors import ConfigError, ProtocolError
+from ..errors import ConfigError, ProtocolError
 
 #: Common prefix of every key.
 ROOT = "rd2oc"

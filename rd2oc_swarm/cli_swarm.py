@@ -4,7 +4,7 @@
 sets ``handler`` to a function ``(args, rest) -> int`` (the exit code), as
 the other subcommands do. ``launch`` runs the whole swarm as child processes,
 or with ``--pieces`` one host's share of it
-(:func:`rd2oc_swarm.launcher.launch`); the others talk to a running swarm's
+(:class:`rd2oc_swarm.runtime.supervisor.Supervisor`); the others talk to a running swarm's
 world over zenoh, from any terminal. docs/swarm.md and docs/deploy.md are
 the user's guides.
 
@@ -35,8 +35,8 @@ def _swarm_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
-    from .bus import add_zenoh_arguments
-    from .launcher import seconds
+    from .argtypes import seconds
+    from .wire.bus import add_zenoh_arguments
 
     _swarm_arg(p)
     add_zenoh_arguments(p)
@@ -54,7 +54,7 @@ def _point(text: str) -> list[float]:
 
 
 def _agent_id(text: str) -> int:
-    from .keys import MAX_AGENT_ID
+    from .wire.keys import MAX_AGENT_ID
 
     try:
         value = int(text)
@@ -68,7 +68,7 @@ def _agent_id(text: str) -> int:
 # ----------------------------------------------------------------- launch
 def _agent_args(args: argparse.Namespace, pieces: frozenset[str]) -> list[str]:
     """The options this launcher passes to each agent it starts."""
-    from .launcher import AGENT_NICE
+    from .runtime.processes import AGENT_NICE
 
     out = [] if args.world_timeout is None else ["--world-timeout", str(args.world_timeout)]
     nice = args.agent_nice
@@ -80,10 +80,12 @@ def _agent_args(args: argparse.Namespace, pieces: frozenset[str]) -> list[str]:
 
 
 def _launch(args: argparse.Namespace, rest: list[str]) -> int:
+    from .argtypes import scenario_argv, scenario_from_args
     from .errors import Rd2ocError
-    from .keys import validate_swarm
-    from .launcher import PIECES, LaunchOptions, launch, router_listen, scenario_argv, scenario_from_args
-    from .records import check_out_dir
+    from .runs.records import check_out_dir
+    from .runtime.options import PIECES, LaunchOptions, router_listen
+    from .runtime.supervisor import launch
+    from .wire.keys import validate_swarm
 
     pieces = args.pieces or frozenset(PIECES)
     try:
@@ -117,11 +119,10 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
             router_config=args.router_config,
             agent_args=_agent_args(args, pieces),
             key_file=None if args.key_file is None else str(Path(args.key_file).resolve()),
-            agent_start=args.agent_start,
         )
         opts.check()
-        from .auth import read_master
-        from .bus import zenoh_config
+        from .wire.auth import read_master
+        from .wire.bus import zenoh_config
 
         # refuse bad zenoh files (a missing TLS file included) and a bad master key before starting anything
         zenoh_config("client", config_file=opts.zenoh_config, overrides=opts.zenoh_set)
@@ -137,16 +138,16 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
 
 # ----------------------------------------------------------------- clients
 def _session(args: argparse.Namespace):
-    from .bus import config_from_args, open_session
+    from .wire.bus import config_from_args, open_session
 
     return open_session(config_from_args(args, "client"), wait_s=min(args.timeout, 2.0))
 
 
 def _client(command: str, args: argparse.Namespace, work) -> int:
-    from .bus import BusError
     from .errors import Rd2ocError
-    from .keys import validate_swarm
-    from .launcher import AdminError
+    from .runtime.admin import AdminError
+    from .wire.bus import BusError
+    from .wire.keys import validate_swarm
 
     try:
         validate_swarm(args.swarm, "--swarm")
@@ -163,7 +164,7 @@ def _client(command: str, args: argparse.Namespace, work) -> int:
 
 
 def _status(args: argparse.Namespace, rest: list[str]) -> int:
-    from .launcher import dumps_status, query_status, status_text
+    from .runtime.admin import dumps_status, query_status, status_text
 
     def work(session: Any) -> int:
         status = query_status(session, args.swarm, args.timeout)
@@ -175,8 +176,8 @@ def _status(args: argparse.Namespace, rest: list[str]) -> int:
 
 def _add(args: argparse.Namespace, rest: list[str]) -> int:
     from .errors import ProtocolError
-    from .launcher import AdminError, admin_request
-    from .protocol import decode_add_reply, encode_add_request
+    from .runtime.admin import AdminError, admin_request
+    from .wire.protocol import decode_add_reply, encode_add_request
 
     def work(session: Any) -> int:
         raw = admin_request(session, args.swarm, "add", encode_add_request(args.swarm, args.count, args.at), args.timeout)
@@ -192,8 +193,8 @@ def _add(args: argparse.Namespace, rest: list[str]) -> int:
 
 def _kill(args: argparse.Namespace, rest: list[str]) -> int:
     from .errors import ProtocolError
-    from .launcher import AdminError, admin_request
-    from .protocol import decode_kill_reply, encode_kill_request
+    from .runtime.admin import AdminError, admin_request
+    from .wire.protocol import decode_kill_reply, encode_kill_request
 
     def work(session: Any) -> int:
         raw = admin_request(session, args.swarm, "kill", encode_kill_request(args.swarm, args.ids), args.timeout)
@@ -212,8 +213,8 @@ def _kill(args: argparse.Namespace, rest: list[str]) -> int:
 
 def _stop(args: argparse.Namespace, rest: list[str]) -> int:
     from .errors import ProtocolError
-    from .launcher import AdminError, admin_request, query_status
-    from .protocol import decode_stop_reply, encode_stop_request
+    from .runtime.admin import AdminError, admin_request, query_status
+    from .wire.protocol import decode_stop_reply, encode_stop_request
 
     def work(session: Any) -> int:
         raw = admin_request(session, args.swarm, "stop", encode_stop_request(args.swarm), args.timeout)
@@ -247,9 +248,10 @@ def add_swarm_commands(subparsers: Any) -> None:
     subparsers : argparse._SubParsersAction
         What ``ArgumentParser.add_subparsers`` returned.
     """
-    from .bus import DEFAULT_ENDPOINT, parse_override
-    from .argtypes import niceness
-    from .launcher import AGENT_NICE, AGENT_STARTS, add_scenario_arguments, parse_ids, parse_pieces, seconds
+    from .argtypes import add_scenario_arguments, niceness, seconds
+    from .runtime.options import parse_ids, parse_pieces
+    from .runtime.processes import AGENT_NICE
+    from .wire.bus import DEFAULT_ENDPOINT, parse_override
 
     p = subparsers.add_parser("launch", help="run a distributed swarm (router, world, N agents as processes), or one host's share of it")
     add_scenario_arguments(p)
@@ -268,9 +270,6 @@ def add_swarm_commands(subparsers: Any) -> None:
     hosts.add_argument("--agent-nice", type=niceness, default=None, metavar="N",
                        help=f"nice value (0-19) added to the agents this launcher starts (default {AGENT_NICE} when it "
                             "also starts the world, so that the world, the clock, gets the CPU first; else 0)")
-    hosts.add_argument("--agent-start", choices=AGENT_STARTS, default="fork",
-                       help="how the agents start: fork (default) from one process that imported their code once "
-                            "(docs/swarm.md), or exec, a fresh interpreter each")
     hosts.add_argument("--world-timeout", type=seconds, default=None, metavar="S",
                        help="agents: seconds to wait for a world that went away (a network cut) before exiting (default 10)")
     p.add_argument("--listen", action="append", default=None, metavar="EP",
@@ -320,7 +319,7 @@ def add_swarm_commands(subparsers: Any) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one swarm subcommand on its own (until ``rd2oc-swarm`` has them): ``python -m rd2oc_swarm.swarm_cli``."""
+    """Run one swarm subcommand on its own (until ``rd2oc-swarm`` has them): ``python -m rd2oc_swarm.cli_swarm``."""
     parser = argparse.ArgumentParser(prog="rd2oc-swarm")
     add_swarm_commands(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
     args = parser.parse_args(argv)

@@ -40,13 +40,18 @@ from collections.abc import Iterator, Sequence
 
 import zenoh
 
-from .errors import ConfigError, Rd2ocError
+from ..errors import ConfigError, Rd2ocError
 
 #: Where the router listens and clients connect by default.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Link lease (ms) the agents use, so a hung agent's liveliness token goes in about this long.
 AGENT_LEASE_MS = 2000
 MODES = ("router", "peer", "client")
+#: Zenoh settings the world and the agents apply before the user's ``--zenoh-set``:
+#: zenoh's shared-memory transport maps a 16 MB pool (or two) into every process that
+#: sends or receives a message above 3 kB, while the swarm's messages are a few kB, so
+#: it is off (``--zenoh-set transport/shared_memory/enabled=true`` turns it back on).
+NO_SHM = (("transport/shared_memory/enabled", "false"),)
 #: Zenoh settings that name a file for TLS or user/password authentication.
 SECURITY_FILES = (
     "transport/link/tls/root_ca_certificate",

@@ -36,7 +36,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import Rd2ocError
+from rd2oc_swarm.errors import Rd2ocError
 
 #: First two octets of every star's subnets (private to its namespaces).
 SUBNET_PREFIX = "10.77"

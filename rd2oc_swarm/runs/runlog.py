@@ -34,10 +34,10 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 import msgpack
 import numpy as np
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 if TYPE_CHECKING:
-    from .coverage.metrics import GroundCost
+    from ..coverage.metrics import GroundCost
 
 JOURNAL = "ticks.msgpack"
 #: Version of the journal's record layout.
@@ -345,9 +345,9 @@ def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict
     last tick), ``misses``, ``ids``, and whatever ``extra`` holds (the world
     adds ``rejected_messages``). ``ground``: as for :func:`~rd2oc_swarm.sim.run_metrics`.
     """
-    from .coverage.metrics import w2
-    from .scenario import parse_scenario
-    from .sim import SimResult, run_metrics
+    from ..coverage.metrics import w2
+    from ..scenario import parse_scenario
+    from ..sim import SimResult, run_metrics
 
     header = journal.header
     scenario = parse_scenario(header["scenario"], origin="journal")
@@ -432,7 +432,7 @@ def load_any(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]
 
     A folder written by ``simulate`` or by a swarm run that finished holds
     ``metrics.json`` and ``trajectory.npz`` (read with
-    :func:`rd2oc_swarm.records.load_run`). A swarm run cut short (world
+    :func:`rd2oc_swarm.runs.records.load_run`). A swarm run cut short (world
     killed) holds only ``ticks.msgpack``: its metrics and arrays are rebuilt
     in memory, without writing anything.
 

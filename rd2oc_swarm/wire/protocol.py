@@ -29,7 +29,7 @@ In the secure profile a state, control, setup query or setup reply travels
 inside a signed envelope (:func:`encode_signed`, :func:`decode_signed`):
 ``{"schema", "swarm", "id", "body", "mac"}``, ``body`` being the message's
 own payload and ``mac`` its HMAC-SHA256 with agent ``id``'s key
-(:mod:`rd2oc_swarm.auth`). A receiver with a key opens the envelope, then
+(:mod:`rd2oc_swarm.wire.auth`). A receiver with a key opens the envelope, then
 decodes ``body`` as usual; a receiver without one refuses envelopes.
 
 Key policy: a missing key is an error; an unknown extra key is ignored (so a
@@ -40,19 +40,19 @@ change that alters the meaning or type of an existing field bumps
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
 
+from ..coverage.inbox import Inbox, decode_inbox, inbox_to_wire
+from ..coverage.ledger import LedgerDelta
+from ..errors import ProtocolError
 from . import auth
-from .coverage.inbox import Inbox, decode_inbox, inbox_to_wire
-from .coverage.ledger import LedgerDelta
-from .errors import ProtocolError
 from .keys import MAX_AGENT_ID, validate_agent_id, validate_swarm
 
 #: Version of the message schema this module reads and writes.
@@ -660,7 +660,7 @@ def decode_control(
     swarm : str
     agent_id : int or None
         The agent it must come from (the id in the key: see
-        :func:`rd2oc_swarm.keys.parse_agent_id`); None: any.
+        :func:`rd2oc_swarm.wire.keys.parse_agent_id`); None: any.
     n : int or None
         Ambient dimension of ``u``.
     expected_tick : int or None
@@ -872,12 +872,12 @@ def encode_signed(body: bytes, kind: str, swarm: str, agent_id: int, key: bytes)
     body : bytes
         The message's own payload (e.g. :func:`encode_state`'s), carried as is.
     kind : str
-        What ``body`` is, one of :data:`rd2oc_swarm.auth.KINDS`; part of the MAC input.
+        What ``body`` is, one of :data:`rd2oc_swarm.wire.auth.KINDS`; part of the MAC input.
     swarm : str
     agent_id : int
         The agent whose key signs it (for a state: the agent it is for).
     key : bytes
-        That agent's key (:func:`rd2oc_swarm.auth.agent_key`).
+        That agent's key (:func:`rd2oc_swarm.wire.auth.agent_key`).
     """
     return _envelope(validate_swarm(swarm), {"id": validate_agent_id(agent_id), "body": bytes(body),
                                             "mac": auth.mac(key, kind, body)})
@@ -891,7 +891,7 @@ def decode_signed(payload: bytes, kind: str, swarm: str, key_for: Callable[[int]
     ----------
     payload : bytes
     kind : str
-        The kind the receiver expects (:data:`rd2oc_swarm.auth.KINDS`).
+        The kind the receiver expects (:data:`rd2oc_swarm.wire.auth.KINDS`).
     swarm : str
     key_for : callable
         Agent id -> that agent's key (the world: its keyring; an agent: its own key).

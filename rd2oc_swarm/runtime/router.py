@@ -1,4 +1,4 @@
-"""A zenoh router as a Python session in router mode: ``python -m rd2oc_swarm.router``.
+"""A zenoh router as a Python session in router mode: ``python -m rd2oc_swarm.runtime.router``.
 
 The world and the agents are clients of it. Once it listens it prints one
 line to stdout, flushed::
@@ -25,8 +25,16 @@ from collections.abc import Sequence
 
 import zenoh
 
-from .bus import DEFAULT_ENDPOINT, BusError, add_zenoh_arguments, config_from_args, endpoints, open_session
-from .errors import ConfigError
+from ..errors import ConfigError
+from ..wire.bus import (
+    DEFAULT_ENDPOINT,
+    BusError,
+    add_zenoh_arguments,
+    config_from_args,
+    endpoints,
+    open_session,
+)
+from .processes import die_with_parent
 
 #: Start of the line printed once the router listens.
 READY_PREFIX = "router ready on "
@@ -76,6 +84,7 @@ def run(args: argparse.Namespace, ready: threading.Event | None = None, stop: th
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: parse ``argv``, run until SIGINT/SIGTERM, return the exit status."""
+    die_with_parent()
     parser = argparse.ArgumentParser(prog="rd2oc-swarm router", description="Run the swarm's zenoh router.")
     add_arguments(parser)
     args = parser.parse_args(argv)

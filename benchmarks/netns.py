@@ -1,7 +1,7 @@
-"""``rd2oc-swarm bench netns``: the swarm on loopback against the swarm across network namespaces.
+"""``python -m benchmarks.netns``: the swarm on loopback against the swarm across network namespaces.
 
 The same lockstep swarm (default ``paper``, 8 agents x 100 ticks, seed 0)
-runs three ways, each in fresh network namespaces (:mod:`rd2oc_swarm.netns`,
+runs three ways, each in fresh network namespaces (:mod:`benchmarks.namespaces`,
 so no other traffic shares the interfaces counted):
 
 ``loopback``
@@ -40,7 +40,7 @@ The benchmark watches through a unix socket the world host's router also
 listens on (a filesystem path is reachable from every namespace). Needs
 root and iproute2; it exits 1 with the reason where namespaces cannot be
 made. ``--json`` prints one JSON line instead of the table. Also runs as
-``python -m rd2oc_swarm.bench.netns``.
+``python -m benchmarks.netns``.
 """
 
 from __future__ import annotations
@@ -61,12 +61,15 @@ from typing import Any
 
 import numpy as np
 
-from ..argtypes import non_negative_int, positive_int, seconds
-from ..launcher import StatusWatcher, child_env, format_ids
-from ..netns import NetnsError, Star, ip, unavailable_reason
-from .swarm import BenchError, percentiles
+from rd2oc_swarm.argtypes import non_negative_int, positive_int, seconds
+from rd2oc_swarm.runtime.options import format_ids
+from rd2oc_swarm.runtime.processes import child_env
 
-ROOT = Path(__file__).resolve().parents[2]
+from .namespaces import NetnsError, Star, ip, unavailable_reason
+from .swarm import BenchError, percentiles
+from .watch import StatusWatcher
+
+ROOT = Path(__file__).resolve().parents[1]
 HUB_CONFIG = ROOT / "deploy" / "hosts" / "router-world-host.json5"
 LEAF_CONFIG = ROOT / "deploy" / "hosts" / "router-agent-host.json5"
 PORT = 7447
@@ -207,8 +210,8 @@ class SwarmRun:
 
     def stop(self) -> None:
         """Ask the world to end the run."""
-        from ..launcher import admin_request
-        from ..protocol import encode_stop_request
+        from rd2oc_swarm.runtime.admin import admin_request
+        from rd2oc_swarm.wire.protocol import encode_stop_request
 
         admin_request(self.watch.session, self.swarm, "stop", encode_stop_request(self.swarm), timeout=5.0)
 
@@ -253,8 +256,8 @@ class SwarmRun:
 
 # ------------------------------------------------------------------ measurements
 def _journal(run_dir: Path) -> tuple[np.ndarray, dict[str, Any], np.ndarray]:
-    from ..records import load_run
-    from ..runlog import read_journal
+    from rd2oc_swarm.runs.records import load_run
+    from rd2oc_swarm.runs.runlog import read_journal
 
     walls = np.array([float(t["wall"]) for t in read_journal(run_dir).ticks])
     metrics, arrays = load_run(run_dir)
@@ -345,7 +348,7 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rd2oc-swarm bench netns", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.netns", description=__doc__.splitlines()[0])
     add = p.add_argument
     add("--scenario", default="paper", metavar="NAME", help="named scenario (default paper)")
     add("--seed", type=non_negative_int, default=0, metavar="S", help="seed (default 0)")
@@ -371,19 +374,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit code (0 done, 1 a run failed or no namespaces here, 2 bad arguments)."""
     args = _parser().parse_args(argv)
     if args.agents < 2 or args.startup_agents < 2:
-        print("rd2oc-swarm bench netns: error: --agents and --startup-agents: at least 2 (one per agent host)",
+        print("python -m benchmarks.netns: error: --agents and --startup-agents: at least 2 (one per agent host)",
               file=sys.stderr)  # fmt: skip
         return 2
     reason = unavailable_reason()
     if reason is not None:
-        print(f"rd2oc-swarm bench netns: cannot run here: {reason}", file=sys.stderr)
+        print(f"python -m benchmarks.netns: cannot run here: {reason}", file=sys.stderr)
         return 1
-    from ..scenario import named_scenario
+    from rd2oc_swarm.scenario import named_scenario
 
     try:
         named_scenario(args.scenario)
     except ValueError as exc:
-        print(f"rd2oc-swarm bench netns: error: {exc}", file=sys.stderr)
+        print(f"python -m benchmarks.netns: error: {exc}", file=sys.stderr)
         return 2
     result: dict[str, Any] = {
         "config": {"scenario": args.scenario, "agents": args.agents, "steps": args.steps, "seed": args.seed,
@@ -416,7 +419,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     result["startup"].append(startup_run(kind, base / f"startup-{kind}", start_args, args.startup_agents,
                                                          args.timeout))  # fmt: skip
         except (BenchError, NetnsError) as exc:
-            print(f"rd2oc-swarm bench netns: {exc}", file=sys.stderr)
+            print(f"python -m benchmarks.netns: {exc}", file=sys.stderr)
             return 1
     result["host"]["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     print(json.dumps(result) if args.json else format_table(result), flush=True)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 METRICS = "metrics.json"
 TRAJECTORY = "trajectory.npz"

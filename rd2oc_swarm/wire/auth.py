@@ -9,7 +9,7 @@ so the world can derive every agent's key while an agent holds only its own.
 Messages between the world and agent ``i`` carry a MAC made with ``K_i``
 (:func:`mac`); docs/protocol.md ("Signed messages") gives the exact bytes,
 docs/security.md the threat model. The envelope that carries the MAC is
-:func:`rd2oc_swarm.protocol.encode_signed`.
+:func:`rd2oc_swarm.wire.protocol.encode_signed`.
 
 Key files are one line of text, readable by their owner only (mode 0600; a
 file that others may read or write is refused)::
@@ -32,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import ConfigError
+from ..errors import ConfigError
 from .keys import validate_agent_id, validate_swarm
 
 #: Bytes in a master key, an agent key and a MAC (HMAC-SHA256).

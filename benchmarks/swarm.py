@@ -1,4 +1,4 @@
-"""``rd2oc-swarm bench swarm``: the distributed swarm's overhead, real-time behaviour and memory.
+"""``python -m benchmarks.swarm``: the distributed swarm's overhead, real-time behaviour and memory.
 
 Three measurements, in one run, with real processes started through
 ``rd2oc-swarm launch`` (each in its own process group, on a free TCP port,
@@ -39,14 +39,14 @@ end):
    the launcher, sampled every ``--interval`` seconds while each swarm runs.
    MB are 10**6 bytes.
 
-Both commands run with :func:`rd2oc_swarm.launcher.child_env` (one BLAS
+Both commands run with :func:`rd2oc_swarm.runtime.processes.child_env` (one BLAS
 thread per process) and ``--no-plot``. The journal's latency is the
 world's view, from its put of the state to its zenoh callback receiving the
 control (both router hops and the agent's work, not the world's own queue
 before it handles the control); the probe's includes its own hop from the
 router instead. ``--json``
 prints one JSON line instead of the table. Also runs as
-``python -m rd2oc_swarm.bench.swarm``.
+``python -m benchmarks.swarm``.
 """
 
 from __future__ import annotations
@@ -68,8 +68,15 @@ from typing import Any
 
 import numpy as np
 
-from ..argtypes import niceness
-from ..launcher import child_env, free_tcp_endpoint, pid_runs, stop_foreign, stop_processes
+from rd2oc_swarm.argtypes import niceness
+from rd2oc_swarm.runtime.processes import (
+    child_env,
+    pid_runs,
+    stop_foreign,
+    stop_processes,
+)
+
+from .watch import free_tcp_endpoint
 
 #: The goals of issue 4.
 GOAL_RATIO = 1.5
@@ -294,8 +301,8 @@ class TickProbe:
     """
 
     def __init__(self, endpoint: str, swarm: str, state_ids: Sequence[int]) -> None:
-        from .. import bus, keys
-        from ..launcher import NO_SHM
+        from rd2oc_swarm.wire import bus, keys
+        from rd2oc_swarm.wire.bus import NO_SHM
 
         self.states: dict[int, dict[int, float]] = {i: {} for i in state_ids}
         self.controls: list[tuple[int, int, float]] = []
@@ -435,7 +442,7 @@ def _pid_words(pids: dict[str, Any]) -> dict[int, tuple[str, ...]]:
     words: dict[int, tuple[str, ...]] = {}
     if not pids:
         return words
-    words[int(pids["router"])] = ("rd2oc_swarm.router",)
+    words[int(pids["router"])] = ("rd2oc_swarm.runtime.router",)
     words[int(pids["world"])] = ("world",)
     for i, pid in pids.get("agents", {}).items():
         words[int(pid)] = ("agent", "--id", str(i))
@@ -459,7 +466,7 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
     ``extra``: more ``launch`` options (e.g. ``--agent-nice 0``). ``during``:
     called once the swarm is ready, with the run's ``pids.json`` as it is
     then, the run folder and the deadline (monotonic); what it returns is
-    the result's ``during`` (:mod:`rd2oc_swarm.bench.stall` freezes the
+    the result's ``during`` (:mod:`benchmarks.stall` freezes the
     swarm from there).
 
     Returns
@@ -477,8 +484,8 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
     BenchError
         If the launcher exits non-zero or runs past ``timeout`` seconds.
     """
-    from ..bus import BusError
-    from ..runlog import read_journal
+    from rd2oc_swarm.runs.runlog import read_journal
+    from rd2oc_swarm.wire.bus import BusError
 
     endpoint = free_tcp_endpoint()
     swarm = f"bench{os.getpid()}x{next(_counter)}"
@@ -932,7 +939,7 @@ def _launch_extra(args: argparse.Namespace) -> list[str]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rd2oc-swarm bench swarm", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.swarm", description=__doc__.splitlines()[0])
     add = p.add_argument
     add("--scenario", default="paper", metavar="NAME", help="named scenario (default paper)")
     add("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
@@ -1005,10 +1012,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     problem = _check(args)
     if problem:
-        print(f"rd2oc-swarm bench swarm: error: {problem}", file=sys.stderr)
+        print(f"python -m benchmarks.swarm: error: {problem}", file=sys.stderr)
         return 2
     load = [round(v, 2) for v in os.getloadavg()]
-    from ..launcher import AGENT_NICE
+    from rd2oc_swarm.runtime.processes import AGENT_NICE
 
     nice = AGENT_NICE if args.agent_nice is None else args.agent_nice
     result: dict[str, Any] = {"host": {"cpus": os.cpu_count(), "loadavg_before": load, "agent_nice": nice}}
@@ -1020,7 +1027,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not args.skip_realtime:
                 result["realtime"] = realtime_bench(args, base)
         except BenchError as exc:
-            print(f"rd2oc-swarm bench swarm: {exc}", file=sys.stderr)
+            print(f"python -m benchmarks.swarm: {exc}", file=sys.stderr)
             return 1
     result["host"]["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     result["host"]["bench_cpu_s"] = time.process_time()

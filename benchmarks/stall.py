@@ -1,4 +1,4 @@
-"""``rd2oc-swarm bench stall``: what a realtime swarm loses when the host takes the cores away.
+"""``python -m benchmarks.stall``: what a realtime swarm loses when the host takes the cores away.
 
 On a shared virtual machine the host now and then runs something else on
 both cores at once (the guest sees it as steal time): every process of the
@@ -16,7 +16,7 @@ SIGCONT): before it, inside it and the two ticks after it, and later (a
 swarm that recovers has none later); the world's overruns (a tick it
 could not finish in time shifts the next one), late controls, and the
 control latency outside the stretch. ``--json`` prints one JSON line.
-Also runs as ``python -m rd2oc_swarm.bench.stall``.
+Also runs as ``python -m benchmarks.stall``.
 """
 
 from __future__ import annotations
@@ -34,11 +34,20 @@ from typing import Any
 
 import numpy as np
 
-from ..argtypes import niceness
-from ..launcher import pid_runs
-from ..runlog import JournalFollower
-from .swarm import (BenchError, _pid_words, _scenario_args, launch_problem, miss_figures, percentiles, run_folders,
-                    run_launch)
+from rd2oc_swarm.argtypes import niceness
+from rd2oc_swarm.runs.runlog import JournalFollower
+from rd2oc_swarm.runtime.processes import pid_runs
+
+from .swarm import (
+    BenchError,
+    _pid_words,
+    _scenario_args,
+    launch_problem,
+    miss_figures,
+    percentiles,
+    run_folders,
+    run_launch,
+)
 
 #: Ticks after the last SIGCONT still counted as the stall's (the tick in flight, and the next one's catch-up).
 AFTER_TICKS = 2
@@ -182,7 +191,7 @@ def format_table(r: dict[str, Any]) -> str:
     lat = s["latency_outside_ms"]
     lines = [
         f"stall: {r['scenario']}, {r['agents']} agents x {r['steps']} ticks at dt {r['dt']:g} s, realtime",
-        f"  router, world and agents stopped together "
+        "  router, world and agents stopped together "
         + (f"once for {r['freeze_ms']:g} ms" if r["count"] == 1 else
            f"{r['count']} times for {r['freeze_ms']:g} ms, one every {r['period_ms']:g} ms")
         + f", from tick {r['first_tick']} (measured stops {r['stopped_ms']['min']:.1f}-"
@@ -202,7 +211,7 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rd2oc-swarm bench stall", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.stall", description=__doc__.splitlines()[0])
     add = p.add_argument
     add("--scenario", default="paper", metavar="NAME", help="named scenario (default paper)")
     add("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
@@ -242,13 +251,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     problem = _check(args)
     if problem:
-        print(f"rd2oc-swarm bench stall: error: {problem}", file=sys.stderr)
+        print(f"python -m benchmarks.stall: error: {problem}", file=sys.stderr)
         return 2
     with run_folders(args.keep, "rd2oc-bench-stall-") as base:
         try:
             result = stall_bench(args, base)
         except BenchError as exc:
-            print(f"rd2oc-swarm bench stall: {exc}", file=sys.stderr)
+            print(f"python -m benchmarks.stall: {exc}", file=sys.stderr)
             return 1
     print(json.dumps(result) if args.json else format_table(result), flush=True)
     return 0
