@@ -2,26 +2,27 @@
 
 ``python -m agent --swarm S --id I [--connect EP]``
 
-Start-up, in this order (so that when the world sees the agent's token, the
-agent already listens for its states):
+Start-up, in this order:
 
 1. open a client session (link lease 2 s: a hung agent's token goes in about
-   2 s); subscribe to ``rd2oc/<S>/agent/<I>/state`` and to the world's token
-   ``rd2oc/<S>/world/alive``;
+   2 s);
 2. ask ``rd2oc/<S>/world/setup`` for its setup, retrying until the world
    answers or ``--setup-timeout`` passes (exit code 3);
 3. rebuild the scenario (``parse_scenario``) and its manifold, and make the
    controller with the world's samples, weights, ``alpha`` and capacity;
-4. declare the token ``rd2oc/<S>/alive/<I>``.
+4. subscribe to ``rd2oc/<S>/agent/<I>/state`` and to the world's token
+   ``rd2oc/<S>/world/alive``, then declare the token ``rd2oc/<S>/alive/<I>``
+   (so when the world sees the token, the agent already listens).
 
-Then, for every state (in the simulator's tick order, :mod:`rd2oc_swarm.sim`):
-merge the inbox's deltas (increasing sender id), consume at ``x_k`` if
-``k > 0``, plan ``u_k`` at ``(x_k, v_k)``, and publish the control with its
-outgoing delta. States that queued up while the agent was busy (or stopped)
-are merged in order and only the newest is planned for. A state that fails
-validation (:mod:`rd2oc_swarm.wire.protocol`, a position off the manifold, a
-velocity not tangent) or does not move time forward is dropped and counted.
-On the final state the agent consumes, answers, and exits 0.
+Then every state is handled in the zenoh callback that receives it, in the
+simulator's tick order (:mod:`rd2oc_swarm.sim`): merge the inbox, consume at
+``x_k`` if ``k > 0``, plan ``u_k`` at ``(x_k, v_k)``, and publish the control
+with the outgoing delta and the ledger's report. One thread wakes per tick,
+and no hand-over to another thread follows. A state that fails validation
+(:mod:`rd2oc_swarm.wire.messages`, a position off the manifold, a velocity
+not tangent) or does not move time forward is dropped and counted. On the
+final state the agent consumes, answers, and exits 0. The main thread only
+waits: for a signal, the final state, or the world's token.
 
 With ``--key-file FILE`` (its own key, or the swarm's master with a warning;
 :mod:`rd2oc_swarm.wire.auth`) the agent signs its setup query and its controls,
@@ -41,8 +42,7 @@ arguments or an unusable setup; 3 no world answered; 4 the world refused
 the id (killed in this run).
 
 This module imports neither scipy, matplotlib nor POT, and the agent turns
-zenoh's shared-memory transport off (:data:`rd2oc_swarm.wire.bus.NO_SHM`): the agent's memory
-budget is about 60 MB.
+zenoh's shared-memory transport off (:data:`rd2oc_swarm.wire.bus.NO_SHM`).
 """
 
 from __future__ import annotations
@@ -50,9 +50,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import queue
 import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from types import SimpleNamespace
@@ -60,18 +60,16 @@ from typing import Any
 
 import numpy as np
 
-from rd2oc_swarm.argtypes import niceness
-from rd2oc_swarm.control.rd2oc import AgentController
-from rd2oc_swarm.coverage.inbox import Inbox
+from rd2oc_swarm.control.controller import AgentController
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
-from rd2oc_swarm.runtime.events import EventQueue
-from rd2oc_swarm.runtime.processes import die_with_parent, lower_priority, quiet_gc
+from rd2oc_swarm.runtime.processes import (
+    LIFELINE_SIGNAL,
+    die_with_parent,
+    quiet_gc,
+)
 from rd2oc_swarm.scenario import parse_scenario
-from rd2oc_swarm.wire import auth, bus, keys, protocol
+from rd2oc_swarm.wire import auth, bus, keys, messages
 from rd2oc_swarm.wire.bus import NO_SHM
-
-#: Most state messages queued; beyond it new ones are dropped and counted.
-STATE_QUEUE = 10_000
 
 EXIT_OK, EXIT_USAGE, EXIT_NO_WORLD, EXIT_REFUSED = 0, 2, 3, 4
 
@@ -81,14 +79,14 @@ class SetupRefused(Rd2ocError, RuntimeError):
 
 
 class AgentCore:
-    """The agent's method side: states in, controls out (no networking).
+    """The agent's method side: state payloads in, control payloads out (no networking).
 
     Parameters
     ----------
     swarm : str
     agent_id : int
-    setup : protocol.SetupMsg
-        The world's setup reply.
+    setup : messages.SetupMsg
+        The world's setup reply (validated).
     pid : int
         Reported in every control (default: this process's).
     key : bytes or None
@@ -102,16 +100,18 @@ class AgentCore:
         its parameters.
     """
 
-    def __init__(self, swarm: str, agent_id: int, setup: protocol.SetupMsg, pid: int | None = None,
-                 key: bytes | None = None) -> None:
+    def __init__(
+        self, swarm: str, agent_id: int, setup: messages.SetupMsg, pid: int | None = None, key: bytes | None = None
+    ) -> None:
         self.swarm = swarm
         self.agent_id = agent_id
         self.key = key
         try:
+            samples, beta0 = setup.arrays()
             scenario = parse_scenario(setup.scenario, origin="setup.scenario")
             self.manifold = scenario.build_manifold()
-            self.manifold.check_point(setup.samples, "setup.samples")
-            target = SimpleNamespace(samples=setup.samples, weights=setup.beta0)
+            self.manifold.check_point(samples, "setup.samples")
+            target = SimpleNamespace(samples=samples, weights=beta0)
             self.controller = AgentController(
                 agent_id, self.manifold, target, setup.alpha, scenario.dt, scenario.horizon, scenario.w_f,
                 setup.capacity,
@@ -119,103 +119,93 @@ class AgentCore:
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"setup: {exc}") from None
         self.n = self.manifold.ambient_dim
-        self.n_samples = int(setup.samples.shape[0])
-        self._mass0 = float(np.sum(setup.beta0))
+        self.n_samples = int(samples.shape[0])
+        self._mass0 = float(np.sum(beta0))
         self.pid = os.getpid() if pid is None else pid
         self.last_tick = -1
         self.rejected = 0
         self.stale = 0
         self.last_error = ""
 
-    def decode(self, payload: bytes) -> tuple[protocol.StateMsg, Inbox] | None:
-        """A state that validates and moves time forward, with its inbox kept flat; or None (counted)."""
+    def decode(self, payload: bytes) -> messages.State | None:
+        """A state that validates and moves time forward; or None (counted in :attr:`rejected` or :attr:`stale`)."""
         try:
             if self.key is not None:
-                _, payload = protocol.decode_signed(payload, "state", self.swarm, self._key, self.agent_id)
-            msg, inbox = protocol.decode_state_flat(payload, self.swarm, self.agent_id, self.n, self.n_samples)
+                _, payload = messages.decode_signed(payload, "state", self.swarm, self._key, self.agent_id)
+            state = messages.decode_state(payload, self.swarm, self.agent_id, self.n, self.n_samples)
             with np.errstate(over="ignore", invalid="ignore"):  # huge coordinates: refused below, quietly
-                self.manifold.check_point(msg.x, "state.x")
-                self.manifold.check_tangent(msg.x, msg.v, "state.v")
+                self.manifold.check_point(state.x, "state.x")
+                self.manifold.check_tangent(state.x, state.v, "state.v")
         except (ProtocolError, ValueError) as exc:
             self.rejected += 1
             self.last_error = str(exc)
             return None
-        if msg.tick <= self.last_tick:
+        if state.tick <= self.last_tick:
             self.stale += 1
             return None
-        self.last_tick = msg.tick
-        return msg, inbox
+        self.last_tick = state.tick
+        return state
 
     def _key(self, agent_id: int) -> bytes:
         assert self.key is not None
         return self.key
 
-    def encode(self, control: protocol.ControlMsg) -> bytes:
-        """A control's payload, signed with this agent's key if it has one."""
-        payload = protocol.encode_control(control)
-        if self.key is None:
-            return payload
-        return protocol.encode_signed(payload, "control", self.swarm, self.agent_id, self.key)
-
-    def handle(self, payloads: Sequence[bytes]) -> tuple[protocol.ControlMsg | None, bool]:
-        """Process the states received since the last call (oldest first).
+    def handle(self, payload: bytes) -> tuple[bytes | None, bool]:
+        """One state in, in the simulator's tick order (:mod:`rd2oc_swarm.sim`); its control out.
 
         Returns
         -------
-        control : ControlMsg or None
-            The answer to the newest valid state (None if none was valid).
+        control : bytes or None
+            The control's payload, signed with this agent's key if it has
+            one (None: the state was refused).
         final : bool
             That state was the final one.
         """
-        decoded = [m for m in (self.decode(p) for p in payloads) if m is not None]
-        if not decoded:
+        state = self.decode(payload)
+        if state is None:
             return None, False
         c = self.controller
-        # oldest first; each sender's newest delta is what its versions are read from
-        c.incoming_inboxes([inbox for _, inbox in decoded])
-        newest = decoded[-1][0]
+        c.incoming(state.inbox, check=False)  # decode_state checked it
         # decode() checked x (shape (n,), on the manifold) and v (tangent at x): no second check
-        if newest.tick > 0:
-            c.consume(newest.x, check=False)
-        u = np.zeros(self.n) if newest.final else c.plan(newest.x, newest.v, check=False).u
-        delta = c.outgoing()
-        # its own values, valid by construction (the world validates what arrives)
-        msg = protocol.trusted(
-            protocol.ControlMsg, swarm=self.swarm, id=self.agent_id, tick=newest.tick, u=u, delta=delta,
-            done=bool(newest.final or c.done), pid=self.pid, rejected=self.rejected,
-            known=max(self._mass0 - float(c.ledger.belief_view.sum()), 0.0),
+        if state.tick > 0:
+            c.consume(state.x, check=False)
+        u = np.zeros(self.n) if state.final else c.plan(state.x, state.v, check=False).u
+        delta = c.outgoing(state.since)
+        out = messages.encode_control(
+            self.swarm, self.agent_id, state.tick, u, delta, c.held(), done=bool(state.final or c.done),
+            pid=self.pid, rejected=self.rejected, known=max(self._mass0 - float(c.ledger.belief_view.sum()), 0.0),
         )  # fmt: skip
-        return msg, newest.final
+        if self.key is not None:
+            out = messages.encode_signed(out, "control", self.swarm, self.agent_id, self.key)
+        return out, state.final
 
 
 # ==================================================================== process
 class AgentProcess:
     """The zenoh side of one agent (see the module docstring)."""
 
-    def __init__(self, swarm: str, agent_id: int, conf: Any, setup_timeout: float, world_timeout: float,
-                 key: bytes | None = None) -> None:
+    def __init__(
+        self, swarm: str, agent_id: int, conf: Any, setup_timeout: float, world_timeout: float, key: bytes | None = None
+    ) -> None:
         self.swarm = swarm
         self.agent_id = agent_id
         self.key = key
         self.conf = conf
         self.setup_timeout = setup_timeout
         self.world_timeout = world_timeout
-        self.events = EventQueue()
         self.stop_signal: int | None = None
+        self.wake = threading.Event()  # something for the main thread: a signal, the final state, the world's token
+        self._lock = threading.Lock()
+        self._core: AgentCore | None = None
+        self._pub: Any = None
+        self._final_tick: int | None = None
+        self._world: list[bool] = []  # the world's token, as it came and went
         self._logged_rejects = 0
 
     def log(self, text: str) -> None:
         print(f"rd2oc-agent[{self.swarm}/{self.agent_id}]: {text}", file=sys.stderr, flush=True)
 
-    @property
-    def dropped(self) -> int:
-        """Events dropped because :data:`STATE_QUEUE` were queued already."""
-        return self.events.dropped
-
-    def _put(self, event: tuple) -> None:
-        self.events.put(event, STATE_QUEUE)
-
-    def query_setup(self, session: Any, deadline: float) -> protocol.SetupMsg | None:
+    def query_setup(self, session: Any, deadline: float) -> messages.SetupMsg | None:
         """Ask the world for this agent's setup until it answers or ``deadline`` (monotonic) passes.
 
         Raises
@@ -223,9 +213,9 @@ class AgentProcess:
         SetupRefused
             The world answered with an error.
         """
-        request = protocol.encode_setup_request(self.swarm, self.agent_id)
+        request = messages.encode(messages.SetupRequest(swarm=self.swarm, id=self.agent_id))
         if self.key is not None:
-            request = protocol.encode_signed(request, "setup-request", self.swarm, self.agent_id, self.key)
+            request = messages.encode_signed(request, "setup-request", self.swarm, self.agent_id, self.key)
         key = keys.setup_key(self.swarm)
         while time.monotonic() < deadline and self.stop_signal is None:
             timeout = max(0.1, min(1.0, deadline - time.monotonic()))
@@ -234,14 +224,14 @@ class AgentProcess:
                     try:
                         raw = reply.ok.payload.to_bytes()
                         if self.key is not None:
-                            _, raw = protocol.decode_signed(raw, "setup", self.swarm, lambda i: self.key, self.agent_id)
-                        return protocol.decode_setup(raw, self.swarm, self.agent_id)
+                            _, raw = messages.decode_signed(raw, "setup", self.swarm, lambda i: self.key, self.agent_id)
+                        return messages.decode_setup(raw, self.swarm, self.agent_id)
                     except ProtocolError as exc:
                         self.log(f"rejected setup reply: {exc}")
                         continue
                 raw = reply.err.payload.to_bytes()
                 try:
-                    message = protocol.decode_error(raw, self.swarm)
+                    message = messages.decode(raw, messages.ErrorReply, self.swarm, "error").error
                 except ProtocolError:
                     message = raw[:200].decode(errors="replace")
                 raise SetupRefused(message)
@@ -249,19 +239,37 @@ class AgentProcess:
                 time.sleep(0.1)
         return None
 
+    # ---------------------------------------------------------------- callbacks (zenoh threads)
+    def _on_state(self, sample: Any) -> None:
+        """Each state is handled where it arrives: decode, Stage C, B, A, the control out (one wake-up a tick)."""
+        with self._lock:
+            core = self._core
+            if core is None or self._final_tick is not None:
+                return
+            before = core.rejected
+            control, final = core.handle(sample.payload.to_bytes())
+            if control is not None:
+                self._pub.put(control)
+                if final:
+                    self._final_tick = core.last_tick
+                    self.wake.set()
+            if core.rejected > before:
+                self._log_reject(core)
+
+    def _on_world(self, sample: Any) -> None:
+        import zenoh
+
+        with self._lock:
+            self._world.append(sample.kind == zenoh.SampleKind.PUT)
+        self.wake.set()
+
+    # ---------------------------------------------------------------- main thread
     def run(self) -> int:
         import zenoh
 
         deadline = time.monotonic() + self.setup_timeout
         with bus.open_session(self.conf, wait_s=self.setup_timeout) as session:
             sw, me = self.swarm, self.agent_id
-            # keep every declaration referenced: a dropped token or subscriber is undeclared
-            declared = [
-                session.declare_subscriber(keys.state_key(sw, me), lambda s: self._put(("state", s.payload.to_bytes()))),
-                session.liveliness().declare_subscriber(
-                    keys.world_alive_key(sw), lambda s: self._put(("world", s.kind == zenoh.SampleKind.PUT)), history=True
-                ),
-            ]
             try:
                 setup = self.query_setup(session, deadline)
             except SetupRefused as exc:
@@ -277,50 +285,50 @@ class AgentProcess:
             except ConfigError as exc:
                 self.log(f"unusable setup: {exc}")
                 return EXIT_USAGE
-            pub = session.declare_publisher(
+            self._pub = session.declare_publisher(
                 keys.control_key(sw, me),
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
-            declared.append(session.liveliness().declare_token(keys.alive_key(sw, me)))
+            self._core = core
+            # keep every declaration referenced: a dropped token or subscriber is undeclared. The state
+            # subscriber comes before the token: when the world sees the token, the agent already listens.
+            declared = [
+                session.declare_subscriber(keys.state_key(sw, me), self._on_state),
+                session.liveliness().declare_subscriber(keys.world_alive_key(sw), self._on_world, history=True),
+                session.liveliness().declare_token(keys.alive_key(sw, me)),
+            ]
             quiet_gc()
             self.log(f"ready: pid {os.getpid()}, joins at tick {setup.tick}, alpha {setup.alpha:.6g}")
             try:
-                return self._loop(session, core, pub)
+                return self._loop(session, core)
             finally:
-                declared.clear()
+                with self._lock:
+                    self._core = None  # a state arriving now is dropped
+                for d in declared:
+                    with contextlib.suppress(Exception):
+                        d.undeclare()
 
-    def _loop(self, session: Any, core: AgentCore, pub: Any) -> int:
+    def _loop(self, session: Any, core: AgentCore) -> int:
         world_gone_since: float | None = None
         while self.stop_signal is None:
-            try:
-                batch = [self.events.get(timeout=0.2)]
-            except queue.Empty:
-                batch = []
-            with contextlib.suppress(queue.Empty):
-                while True:
-                    batch.append(self.events.get_nowait())
-            states = [e[1] for e in batch if e[0] == "state"]
-            for e in batch:
-                if e[0] != "world":
-                    continue
-                if not e[1]:
+            self.wake.wait(0.2)
+            self.wake.clear()
+            if self._final_tick is not None:
+                self.log(f"final tick {self._final_tick}: done (cpu {time.process_time():.2f} s)")
+                return EXIT_OK
+            with self._lock:
+                changes, self._world = self._world, []
+            for present in changes:
+                if not present:
                     if world_gone_since is None:
                         world_gone_since = time.monotonic()
-                        self.log(f"the world's token is gone at tick {core.last_tick}; waiting up to {self.world_timeout:g} s")
+                        self.log(
+                            f"the world's token is gone at tick {core.last_tick}; waiting up to {self.world_timeout:g} s"
+                        )
                 elif world_gone_since is not None:
                     world_gone_since = None
                     if not self._same_run(session, core):
-                        return EXIT_OK
-            if states:
-                before = core.rejected
-                control, final = core.handle(states)
-                if core.rejected > before:
-                    self._log_reject(core)
-                if control is not None:
-                    pub.put(core.encode(control))
-                    if final:
-                        self.log(f"final tick {control.tick}: done (cpu {time.process_time():.2f} s)")
                         return EXIT_OK
             if world_gone_since is not None and time.monotonic() - world_gone_since > self.world_timeout:
                 self.log(f"no world for {self.world_timeout:g} s: exiting")
@@ -369,18 +377,34 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rd2oc-agent", description="One agent of a distributed R-D2OC swarm.")
     p.add_argument("--swarm", default="default", help="swarm name, [A-Za-z0-9_-]{1,64} (default: default)")
     p.add_argument("--id", type=_agent_id, required=True, help="agent id, a non-negative integer")
-    p.add_argument("--setup-timeout", type=_seconds, default=30.0, metavar="S",
-                   help="seconds to wait for the world's setup (default 30)")
-    p.add_argument("--world-timeout", type=_seconds, default=10.0, metavar="S",
-                   help="seconds to wait for a world that went away before exiting (default 10)")
-    p.add_argument("--nice", type=niceness, default=0, metavar="N",
-                   help="add N (0-19) to this process's nice value: on a host it shares with the world, "
-                        "the world (the clock) then gets the CPU first (default 0; launch passes its --agent-nice)")
-    p.add_argument("--lease-ms", type=int, default=bus.AGENT_LEASE_MS, metavar="MS",
-                   help=f"link lease, ms: a hung agent is dropped after about this long (default {bus.AGENT_LEASE_MS})")
-    p.add_argument("--key-file", metavar="FILE", default=None,
-                   help="this agent's key (rd2oc-swarm keys agent ...): sign controls, accept only signed states "
-                        "(default: unsigned)")
+    p.add_argument(
+        "--setup-timeout",
+        type=_seconds,
+        default=30.0,
+        metavar="S",
+        help="seconds to wait for the world's setup (default 30)",
+    )
+    p.add_argument(
+        "--world-timeout",
+        type=_seconds,
+        default=10.0,
+        metavar="S",
+        help="seconds to wait for a world that went away before exiting (default 10)",
+    )
+    p.add_argument(
+        "--lease-ms",
+        type=int,
+        default=bus.AGENT_LEASE_MS,
+        metavar="MS",
+        help=f"link lease, ms: a hung agent is dropped after about this long (default {bus.AGENT_LEASE_MS})",
+    )
+    p.add_argument(
+        "--key-file",
+        metavar="FILE",
+        default=None,
+        help="this agent's key (rd2oc-swarm keys agent ...): sign controls, accept only signed states "
+        "(default: unsigned)",
+    )
     bus.add_zenoh_arguments(p)
     return p
 
@@ -395,19 +419,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         conf = bus.config_from_args(args, "client", lease_ms=args.lease_ms)
         key = None
         if args.key_file is not None:
-            key = auth.read_agent_key(args.key_file, args.swarm, args.id,
-                                      warn=lambda text: print(f"rd2oc-agent: warning: {text}", file=sys.stderr))
+            key = auth.read_agent_key(
+                args.key_file,
+                args.swarm,
+                args.id,
+                warn=lambda text: print(f"rd2oc-agent: warning: {text}", file=sys.stderr),
+            )
     except (Rd2ocError, ValueError) as exc:
         print(f"rd2oc-agent: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    if args.nice:
-        lower_priority(args.nice)
     proc = AgentProcess(args.swarm, args.id, conf, args.setup_timeout, args.world_timeout, key)
 
     def on_signal(signum: int, frame: object) -> None:
         proc.stop_signal = signum
+        proc.wake.set()
 
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in (signal.SIGINT, signal.SIGTERM, LIFELINE_SIGNAL):
         signal.signal(s, on_signal)
     try:
         return proc.run()

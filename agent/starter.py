@@ -8,7 +8,7 @@ zenoh and this project. The starter imports :mod:`agent.agent` (and so
 everything an agent needs) once, then forks one child per agent, which runs
 :func:`agent.agent.main` with the arguments it was given. The starter never
 opens a zenoh session and starts no thread (it forks: a fork of a process
-that holds a session hangs, ``shared/notes/zenoh.md``), so every child opens
+that holds a session hangs), so every child opens
 its own session in a process that has none.
 
 Protocol: one JSON object per line on stdin, one JSON answer per line on
@@ -62,7 +62,7 @@ _MASK = signal.pthread_sigmask(signal.SIG_BLOCK, [])
 import setproctitle  # noqa: E402
 
 import agent.agent  # noqa: E402  -- the whole point: imported once, before any fork
-from rd2oc_swarm.runtime.processes import LIFELINE_ENV, die_with_parent, python_module
+from rd2oc_swarm.runtime.processes import LIFELINE_ENV, die_with_parent, python_module  # noqa: E402
 
 #: Seconds :func:`select.select` waits for a request before the starter looks for exited children.
 POLL_S = 0.05
@@ -149,7 +149,7 @@ class Starter:
     def send(self, answer: dict[str, Any]) -> None:
         data = (json.dumps(answer) + "\n").encode()
         while data:
-            data = data[os.write(self.answers, data):]
+            data = data[os.write(self.answers, data) :]
 
     # ------------------------------------------------------------ requests
     def read_lines(self) -> list[bytes] | None:
@@ -311,7 +311,7 @@ def _run_child(argv: list[str], log_fd: int, ready_w: int, pipes: Sequence[int],
         else:
             print(code, file=sys.stderr)
             rc = 1
-    except BaseException:  # noqa: BLE001 -- anything: its traceback goes to the agent's log
+    except BaseException:
         traceback.print_exc()
         rc = 1
     finally:

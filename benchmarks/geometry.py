@@ -51,7 +51,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead of a table")
     p.add_argument("--repeat", type=int, default=5, help="runs per figure, best kept (default 5)")
     p.add_argument("--pairs", type=int, default=1000, help="pairs per shape, at least the largest batch (default 1000)")
-    p.add_argument("--max-frac", type=float, default=0.9, help="geodesic lengths up to this fraction of log_radius (default 0.9)")
+    p.add_argument(
+        "--max-frac", type=float, default=0.9, help="geodesic lengths up to this fraction of log_radius (default 0.9)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batches", type=int, nargs="+", default=list(BATCHES), help="batch sizes (default 1 10 1000)")
     p.add_argument("--no-import", action="store_true", help="skip the cold-import measurement")
@@ -148,7 +150,9 @@ def _cold_import(module: str, repeat: int) -> dict[str, float]:
     for _ in range(repeat):
         out = subprocess.run(
             [sys.executable, "-c", _IMPORT_PROBE.format(module=module)],
-            capture_output=True, text=True, check=True,
+            capture_output=True,
+            text=True,
+            check=True,
         ).stdout.split()
         t = float(out[0])
         if t < best_t:
@@ -164,8 +168,12 @@ def run(args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(args.seed)
     result: dict = {
         "settings": {
-            "pairs": n, "max_frac": args.max_frac, "repeat": args.repeat, "seed": args.seed,
-            "batches": batches, "unit": "microseconds per point (per call for geographiclib)",
+            "pairs": n,
+            "max_frac": args.max_frac,
+            "repeat": args.repeat,
+            "seed": args.seed,
+            "batches": batches,
+            "unit": "microseconds per point (per call for geographiclib)",
         },
         "shapes": {},
     }
@@ -175,7 +183,10 @@ def run(args: argparse.Namespace) -> dict:
         entry = {
             "axes": list(axes),
             "log_radius": M.log_radius,
-            "ops": {op: {str(b): t for b, t in d.items()} for op, d in _time_ops(M, x, v, w, y, batches, args.repeat).items()},
+            "ops": {
+                op: {str(b): t for b, t in d.items()}
+                for op, d in _time_ops(M, x, v, w, y, batches, args.repeat).items()
+            },
         }
         if axes[0] == axes[1]:
             entry["geographiclib"] = _geographiclib(axes, x, y, v, args.repeat)
@@ -191,8 +202,10 @@ def run(args: argparse.Namespace) -> dict:
 def _print_table(result: dict) -> None:
     s = result["settings"]
     batches = s["batches"]
-    print(f"Ellipsoid geometry, {s['unit']}; best of {s['repeat']}; "
-          f"|v| uniform in [0, {s['max_frac']:g}] x log_radius, {s['pairs']} pairs, seed {s['seed']}")
+    print(
+        f"Ellipsoid geometry, {s['unit']}; best of {s['repeat']}; "
+        f"|v| uniform in [0, {s['max_frac']:g}] x log_radius, {s['pairs']} pairs, seed {s['seed']}"
+    )
     head = "".join(f"{'batch ' + str(b):>12}" for b in batches)
     for name, entry in result["shapes"].items():
         print(f"\n{name}  (log_radius {entry['log_radius']:.4f})")

@@ -108,8 +108,9 @@ class SwarmRun:
         Further options for the launchers that start the world.
     """
 
-    def __init__(self, kind: str, base: Path, scenario_args: Sequence[str], agents: int,
-                 launch_args: Sequence[str] = ()) -> None:
+    def __init__(
+        self, kind: str, base: Path, scenario_args: Sequence[str], agents: int, launch_args: Sequence[str] = ()
+    ) -> None:
         if kind not in ARMS:
             raise ValueError(f"kind: expected one of {ARMS}, got {kind!r}")
         self.kind = kind
@@ -166,8 +167,9 @@ class SwarmRun:
                 return f"{self.kind}: launcher {x.name} exited with {x.proc.returncode}:\n{x.tail()}"
         return None
 
-    def wait_status(self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str,
-                    or_ended: bool = False) -> dict[str, Any] | None:
+    def wait_status(
+        self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str, or_ended: bool = False
+    ) -> dict[str, Any] | None:
         """Poll the world's status every 50 ms until ``pred``; :class:`BenchError` after ``timeout`` s.
 
         With ``or_ended``, None once every launcher has exited 0 (the run ended first).
@@ -203,17 +205,19 @@ class SwarmRun:
             try:
                 x.proc.wait(timeout=max(deadline - time.monotonic(), 0.0))
             except subprocess.TimeoutExpired:
-                raise BenchError(f"{self.kind}: launcher {x.name} still running after {timeout:g} s:\n{x.tail()}") from None
+                raise BenchError(
+                    f"{self.kind}: launcher {x.name} still running after {timeout:g} s:\n{x.tail()}"
+                ) from None
         problem = self._failed()
         if problem:
             raise BenchError(problem)
 
     def stop(self) -> None:
         """Ask the world to end the run."""
-        from rd2oc_swarm.runtime.admin import admin_request
-        from rd2oc_swarm.wire.protocol import encode_stop_request
+        from rd2oc_swarm.runtime.admin import ask
+        from rd2oc_swarm.wire import messages
 
-        admin_request(self.watch.session, self.swarm, "stop", encode_stop_request(self.swarm), timeout=5.0)
+        ask(self.watch.session, self.swarm, "stop", messages.StopRequest(swarm=self.swarm), messages.StopReply, 5.0)
 
     def counted_bytes(self) -> int:
         """The bytes counted for bandwidth (see the module docstring), summed, before dividing by hops."""
@@ -264,8 +268,9 @@ def _journal(run_dir: Path) -> tuple[np.ndarray, dict[str, Any], np.ndarray]:
     return walls, metrics, arrays["positions"]
 
 
-def tick_run(kind: str, base: Path, scenario_args: Sequence[str], agents: int, timeout: float,
-             delay_ms: float | None = None) -> dict[str, Any]:
+def tick_run(
+    kind: str, base: Path, scenario_args: Sequence[str], agents: int, timeout: float, delay_ms: float | None = None
+) -> dict[str, Any]:
     """One lockstep run laid out as ``kind``: tick durations, bandwidth per agent, positions."""
     base.mkdir(parents=True)
     run = SwarmRun(kind, base, scenario_args, agents, launch_args=["--tick-timeout", "20"])
@@ -341,7 +346,9 @@ def format_table(result: dict[str, Any]) -> str:
     for note in result.get("skipped", []):
         lines.append(f"skipped: {note}")
     if result.get("startup"):
-        lines.append(f"startup of {result['config']['startup_agents']} agents (launchers started -> world lists all alive):")
+        lines.append(
+            f"startup of {result['config']['startup_agents']} agents (launchers started -> world lists all alive):"
+        )
         for r in result["startup"]:
             lines.append(f"  {r['kind']:<20} {r['ready_s']:.1f} s")
     return "\n".join(lines)
@@ -404,7 +411,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             ticks_args = _scenario_args(args, args.agents, args.steps)
             for n, (kind, delay) in enumerate(plan):
                 try:
-                    result["ticks"].append(tick_run(kind, base / f"ticks-{n}", ticks_args, args.agents, args.timeout, delay))
+                    result["ticks"].append(
+                        tick_run(kind, base / f"ticks-{n}", ticks_args, args.agents, args.timeout, delay)
+                    )
                 except NetnsError as exc:
                     if delay is None:
                         raise

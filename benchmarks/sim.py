@@ -65,8 +65,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.sim", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME", help="named scenario (default paper)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
-    parser.add_argument("--case", type=_case, action="append", metavar="AxS",
-                        help="agents, or agents x samples (e.g. 8x1600), repeatable (default: the table in README)")
+    parser.add_argument(
+        "--case",
+        type=_case,
+        action="append",
+        metavar="AxS",
+        help="agents, or agents x samples (e.g. 8x1600), repeatable (default: the table in README)",
+    )
     parser.add_argument("--json", action="store_true", help="one JSON line")
     args = parser.parse_args(argv)
     try:
@@ -79,12 +84,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps({"scenario": args.scenario, "seed": args.seed, "rows": rows}))
         return 0
     print(f"in-process simulator: {args.scenario}, seed {args.seed}")
-    print("| agents | samples | ticks run | `sim.run` | metrics (W2 by exact OT) | ms per agent-tick | coverage | W2 / W2 static | entries per delta |")
+    print(
+        "| agents | samples | ticks run | `sim.run` | metrics (W2 by exact OT) | ms per agent-tick | coverage | W2 / W2 static | entries per delta |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['agents']} | {r['samples']} | {r['ticks']} | {r['run_s']:.1f} s | {r['metrics_s']:.1f} s | "
-              f"{r['ms_per_agent_tick']:.2f} | {r['coverage_progress']:.3f} | {r['w2']:.3f} / {r['w2_static']:.3f} | "
-              f"{r['mean_delta_entries']:.1f} |")
+        print(
+            f"| {r['agents']} | {r['samples']} | {r['ticks']} | {r['run_s']:.1f} s | {r['metrics_s']:.1f} s | "
+            f"{r['ms_per_agent_tick']:.2f} | {r['coverage_progress']:.3f} | {r['w2']:.3f} / {r['w2_static']:.3f} | "
+            f"{r['mean_delta_entries']:.1f} |"
+        )
     return 0
 
 

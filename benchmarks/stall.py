@@ -34,7 +34,6 @@ from typing import Any
 
 import numpy as np
 
-from rd2oc_swarm.argtypes import niceness
 from rd2oc_swarm.runs.runlog import JournalFollower
 from rd2oc_swarm.runtime.processes import pid_runs
 
@@ -82,8 +81,9 @@ def _signal_all(pids: Sequence[int], sig: signal.Signals) -> None:
             os.kill(pid, sig)
 
 
-def freeze_swarm(pids: dict[str, Any], run_dir: Path, deadline: float, at: int, freeze_s: float, period_s: float,
-                 count: int) -> dict[str, Any]:
+def freeze_swarm(
+    pids: dict[str, Any], run_dir: Path, deadline: float, at: int, freeze_s: float, period_s: float, count: int
+) -> dict[str, Any]:
     """Wait for tick ``at``, then stop the router, the world and the agents ``count`` times.
 
     Returns
@@ -157,13 +157,24 @@ def stall_figures(run: dict[str, Any], first: int, last: int) -> dict[str, Any]:
 def stall_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
     """One realtime launch, frozen as ``args`` says."""
     sc = _scenario_args(args.scenario, args.agents, args.steps, args.seed, args.samples)
-    extra = [] if args.agent_nice is None else ["--agent-nice", str(args.agent_nice)]
+    extra: list[str] = []
 
     def during(pids: dict[str, Any], run_dir: Path, deadline: float) -> dict[str, Any]:
         return freeze_swarm(pids, run_dir, deadline, args.at, args.freeze / 1e3, args.period / 1e3, args.count)
 
-    run = run_launch("realtime", sc, args.agents, base / "realtime", args.timeout, args.tick_timeout,
-                     args.ready_timeout, args.interval, False, extra, during=during)
+    run = run_launch(
+        "realtime",
+        sc,
+        args.agents,
+        base / "realtime",
+        args.timeout,
+        args.tick_timeout,
+        args.ready_timeout,
+        args.interval,
+        False,
+        extra,
+        during=during,
+    )
     frozen = run["during"]
     stopped = frozen["stopped_s"]
     return {
@@ -192,8 +203,11 @@ def format_table(r: dict[str, Any]) -> str:
     lines = [
         f"stall: {r['scenario']}, {r['agents']} agents x {r['steps']} ticks at dt {r['dt']:g} s, realtime",
         "  router, world and agents stopped together "
-        + (f"once for {r['freeze_ms']:g} ms" if r["count"] == 1 else
-           f"{r['count']} times for {r['freeze_ms']:g} ms, one every {r['period_ms']:g} ms")
+        + (
+            f"once for {r['freeze_ms']:g} ms"
+            if r["count"] == 1
+            else f"{r['count']} times for {r['freeze_ms']:g} ms, one every {r['period_ms']:g} ms"
+        )
         + f", from tick {r['first_tick']} (measured stops {r['stopped_ms']['min']:.1f}-"
         f"{r['stopped_ms']['max']:.1f} ms, {r['stopped_ms']['total']:.0f} ms in all); the last ended in tick "
         f"{r['last_tick']}",
@@ -204,8 +218,10 @@ def format_table(r: dict[str, Any]) -> str:
     if m["missed_ticks"]:
         lines.append("  ticks with misses (tick: agents): " + ", ".join(f"{k}: {n}" for k, n in m["missed_ticks"]))
     if lat:
-        lines.append(f"  control latency outside the stretch (journal): p50 {lat['p50']:.1f}  p99 {lat['p99']:.1f}  "
-                     f"max {lat['max']:.1f} ms")
+        lines.append(
+            f"  control latency outside the stretch (journal): p50 {lat['p50']:.1f}  p99 {lat['p99']:.1f}  "
+            f"max {lat['max']:.1f} ms"
+        )
     lines.append(f"  longest tick (journal): {1e3 * r['max_tick_gap_s']:.0f} ms")
     return "\n".join(lines)
 
@@ -220,11 +236,16 @@ def _parser() -> argparse.ArgumentParser:
     add("--steps", type=int, default=150, metavar="K", help="ticks (default 150)")
     add("--at", type=int, default=50, metavar="K", help="first stop once tick K is recorded (default 50)")
     add("--freeze", type=float, default=150.0, metavar="MS", help="length of each stop, ms (default 150)")
-    add("--period", type=float, default=100.0, metavar="MS", help="from one stop's start to the next's, ms (default 100)")
+    add(
+        "--period",
+        type=float,
+        default=100.0,
+        metavar="MS",
+        help="from one stop's start to the next's, ms (default 100)",
+    )
     add("--count", type=int, default=1, metavar="N", help="stops (default 1)")
     add("--tick-timeout", type=float, default=10.0, metavar="S", help="launch --tick-timeout (default 10)")
     add("--ready-timeout", type=float, default=300.0, metavar="S", help="launch --ready-timeout (default 300)")
-    add("--agent-nice", type=niceness, default=None, metavar="N", help="launch --agent-nice (default: launch's)")
     add("--timeout", type=float, default=900.0, metavar="S", help="seconds the launch may run (default 900)")
     add("--interval", type=float, default=0.5, metavar="S", help="seconds between /proc samples (default 0.5)")
     add("--keep", metavar="DIR", default=None, help="keep the run folder under DIR (must not exist or be empty)")

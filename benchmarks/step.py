@@ -14,7 +14,8 @@ import sys
 from collections.abc import Sequence
 
 from rd2oc_swarm.control.lqr import bench as riccati_bench
-from rd2oc_swarm.control.rd2oc import alpha_for, bench_step
+from rd2oc_swarm.control.rd2oc import alpha_for
+from rd2oc_swarm.experiments.timing import bench_step
 from rd2oc_swarm.scenario import DEFAULT_SCENARIO, named_scenario
 
 

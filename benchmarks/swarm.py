@@ -68,7 +68,6 @@ from typing import Any
 
 import numpy as np
 
-from rd2oc_swarm.argtypes import niceness
 from rd2oc_swarm.runtime.processes import (
     child_env,
     pid_runs,
@@ -199,9 +198,11 @@ class ProcSampler:
         self._thread.start()
 
     def stop(self) -> None:
+        """Stop sampling, with one last sample (a run shorter than ``interval`` still has two)."""
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5.0)
+        self.sample_now()
 
     def sample_now(self) -> None:
         """Take a sample at once (e.g. of processes just added: a short run may end before the next round)."""
@@ -261,7 +262,9 @@ class ProcSampler:
         if len(self.machine) < 2:
             return 0.0, 0.0, 0.0
         m = np.array(self.machine)
-        busy, total, steal = (float(np.interp(t1, m[:, 0], m[:, k]) - np.interp(t0, m[:, 0], m[:, k])) for k in (1, 2, 3))
+        busy, total, steal = (
+            float(np.interp(t1, m[:, 0], m[:, k]) - np.interp(t0, m[:, 0], m[:, k])) for k in (1, 2, 3)
+        )
         return busy, total, steal
 
     def memory(self, pid: int) -> dict[str, float] | None:
@@ -321,7 +324,7 @@ class TickProbe:
         try:
             obj = msgpack.unpackb(raw, raw=False)
             tick, agent_id = obj["tick"], obj["id"]
-        except Exception:  # noqa: BLE001 -- anything on the wire; a probe only skips what it cannot read
+        except Exception:
             return None
         if not (isinstance(tick, int) and isinstance(agent_id, int)):
             return None
@@ -412,8 +415,9 @@ def run_simulate(scenario_args: Sequence[str], out: Path, timeout: float) -> dic
     """
     cmd = _cli("simulate", *scenario_args, "--out", str(out), "--quiet", "--no-plot")
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env=child_env())
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, env=child_env()
+    )
     try:
         _, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -457,13 +461,22 @@ def _poll(pred: Callable[[], Any], deadline: float, interval: float = 0.05) -> A
         time.sleep(interval)
 
 
-def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Path, timeout: float,
-               tick_timeout: float, ready_timeout: float, interval: float, probe: bool,
-               extra: Sequence[str] = (), during: Callable[[dict[str, Any], Path, float], Any] | None = None,
-               ) -> dict[str, Any]:
+def run_launch(
+    mode: str,
+    scenario_args: Sequence[str],
+    agents: int,
+    run_dir: Path,
+    timeout: float,
+    tick_timeout: float,
+    ready_timeout: float,
+    interval: float,
+    probe: bool,
+    extra: Sequence[str] = (),
+    during: Callable[[dict[str, Any], Path, float], Any] | None = None,
+) -> dict[str, Any]:
     """One ``rd2oc-swarm launch`` with ``/proc`` sampling and (optionally) the tick probe.
 
-    ``extra``: more ``launch`` options (e.g. ``--agent-nice 0``). ``during``:
+    ``extra``: more ``launch`` options. ``during``:
     called once the swarm is ready, with the run's ``pids.json`` as it is
     then, the run folder and the deadline (monotonic); what it returns is
     the result's ``during`` (:mod:`benchmarks.stall` freezes the
@@ -489,16 +502,31 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
 
     endpoint = free_tcp_endpoint()
     swarm = f"bench{os.getpid()}x{next(_counter)}"
-    cmd = _cli("launch", *scenario_args, "--swarm", swarm, "--listen", endpoint, "--out", str(run_dir),
-               f"--{mode}", "--no-plot", "--tick-timeout", f"{tick_timeout:g}", "--ready-timeout", f"{ready_timeout:g}",
-               *extra)
+    cmd = _cli(
+        "launch",
+        *scenario_args,
+        "--swarm",
+        swarm,
+        "--listen",
+        endpoint,
+        "--out",
+        str(run_dir),
+        f"--{mode}",
+        "--no-plot",
+        "--tick-timeout",
+        f"{tick_timeout:g}",
+        "--ready-timeout",
+        f"{ready_timeout:g}",
+        *extra,
+    )
     sampler = ProcSampler(interval)
     tick_probe: TickProbe | None = None
     pids: dict[str, Any] | None = None
     t0 = time.monotonic()
     deadline = t0 + timeout
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env=child_env())
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, env=child_env()
+    )
     out, err = _Lines(proc.stdout), _Lines(proc.stderr)
     leftover: list[int] = []
     try:
@@ -518,8 +546,9 @@ def run_launch(mode: str, scenario_args: Sequence[str], agents: int, run_dir: Pa
                 tick_probe = TickProbe(endpoint, swarm, sorted({0, agents - 1}))
             except BusError as exc:
                 raise BenchError(f"the probe could not connect to {endpoint}: {exc}") from None
-        ready = _poll(lambda: out.find(lambda s: s.startswith("swarm ") and " ready: " in s) or proc.poll() is not None,
-                      deadline)
+        ready = _poll(
+            lambda: out.find(lambda s: s.startswith("swarm ") and " ready: " in s) or proc.poll() is not None, deadline
+        )
         t_ready = time.monotonic()
         if not isinstance(ready, str):
             raise BenchError(f"launch not ready (exit {proc.poll()}): {err.tail()}")
@@ -587,8 +616,10 @@ def memory_figures(run: dict[str, Any]) -> dict[str, Any]:
             by_role.setdefault(role, []).append(mem)
     out: dict[str, Any] = {}
     agents = by_role.get("agent", [])
-    out["agents"] = {key: _spread([m[key] for m in agents if key in m])
-                     for key in ("rss_mb", "hwm_mb", "anon_mb", "file_mb", "pss_mb")}
+    out["agents"] = {
+        key: _spread([m[key] for m in agents if key in m])
+        for key in ("rss_mb", "hwm_mb", "anon_mb", "file_mb", "pss_mb")
+    }
     out["agents"]["sampled"] = len(agents)
     for role in ("world", "router", "launcher"):
         mems = by_role.get(role)
@@ -623,10 +654,20 @@ def cpu_figures(run: dict[str, Any]) -> dict[str, Any]:
                if cpu > 0}
         for role, by in threads.items() if role in ("world", "agent") and sum(by.values()) > 0
     }  # fmt: skip
+    agent_ticks = max(ticks * len(agent_cpu), 1)
     return {
         "window_s": span,
         "window": how,
         "cores": os.cpu_count(),
+        # CPU per agent-tick, ms: each role's CPU over the window divided by ticks x agents
+        "per_agent_tick_ms": {
+            "agents": 1e3 * per_role.get("agent", 0.0) / agent_ticks,
+            "world": 1e3 * per_role.get("world", 0.0) / agent_ticks,
+            "router": 1e3 * per_role.get("router", 0.0) / agent_ticks,
+            "swarm": 1e3
+            * (per_role.get("agent", 0.0) + per_role.get("world", 0.0) + per_role.get("router", 0.0))
+            / agent_ticks,
+        },
         "world_s": per_role.get("world", 0.0),
         "world_ms_per_tick": 1e3 * per_role.get("world", 0.0) / max(ticks, 1),
         "agents_s": per_role.get("agent", 0.0),
@@ -669,7 +710,9 @@ def miss_figures(run: dict[str, Any]) -> dict[str, Any]:
         "missed_pct": 100.0 * n_miss / due if due else None,
         "ticks_with_miss_pct": 100.0 * float(misses[:-1].any(axis=1).sum()) / ticks,
         # [tick, agents that missed it]: whether misses cluster (a costly tick) or spread out
-        "missed_ticks": [[int(k), int(misses[k].sum())] for k in np.flatnonzero(misses[:-1].any(axis=1))[:MISSED_TICKS]],
+        "missed_ticks": [
+            [int(k), int(misses[k].sum())] for k in np.flatnonzero(misses[:-1].any(axis=1))[:MISSED_TICKS]
+        ],
         "late_controls": m.get("late_controls"),
         "overruns": m.get("overruns"),
         "rejected_messages": m.get("rejected_messages"),
@@ -715,8 +758,18 @@ def lockstep_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
             if what == "simulate":
                 got[what] = run_simulate(sc, base / f"simulate-{r}", args.timeout)
             else:
-                got[what] = run_launch("lockstep", sc, args.lockstep_agents, base / f"lockstep-{r}", args.timeout,
-                                       args.tick_timeout, args.ready_timeout, args.interval, False, _launch_extra(args))
+                got[what] = run_launch(
+                    "lockstep",
+                    sc,
+                    args.lockstep_agents,
+                    base / f"lockstep-{r}",
+                    args.timeout,
+                    args.tick_timeout,
+                    args.ready_timeout,
+                    args.interval,
+                    False,
+                    _launch_extra(args),
+                )
         a, b = got["launch"]["positions"], got["simulate"]["positions"]
         diffs.append(float(np.abs(a - b).max()) if a.shape == b.shape else None)
         sims.append(got["simulate"])
@@ -776,24 +829,37 @@ def _run_brief(s: dict[str, Any]) -> dict[str, Any]:
         "starved": steal is not None and steal > STARVED_STEAL_PCT,
         "agent_ms_per_tick": c["agent_ms_per_tick"],
         "world_ms_per_tick": c["world_ms_per_tick"],
+        "per_agent_tick_ms": c["per_agent_tick_ms"],
+        "overruns": m["overruns"],
+        "tick_ms": s["ticks"]["tick_ms"],
         "agent_hwm_mb_max": (s["memory"]["agents"].get("hwm_mb") or {}).get("max"),
         "goal_met": m["missed_pct"] is not None and m["missed_pct"] < GOAL_MISSED_PCT,
     }
 
 
-def realtime_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
-    """``args.realtime_repeat`` ``launch --realtime`` runs, one after the other.
+def realtime_bench(args: argparse.Namespace, base: Path, agents: int) -> dict[str, Any]:
+    """``args.realtime_repeat`` ``launch --realtime`` runs of ``agents`` agents, one after the other.
 
     The verdict is on the median run's missed share (:func:`median_run`),
     as the lockstep ratio is of medians: on a shared host one run can fall
     on a stretch where the host takes the cores away. The median run's
     figures come in full, every run's in ``runs``.
     """
-    sc = _scenario_args(args.scenario, args.realtime_agents, args.realtime_steps, args.seed, args.samples)
+    sc = _scenario_args(args.scenario, agents, args.realtime_steps, args.seed, args.samples)
     summaries, dts, nominal = [], [], []
     for r in range(args.realtime_repeat):
-        run = run_launch("realtime", sc, args.realtime_agents, base / f"realtime-{r}", args.timeout, args.tick_timeout,
-                         args.ready_timeout, args.interval, args.probe, _launch_extra(args))
+        run = run_launch(
+            "realtime",
+            sc,
+            agents,
+            base / f"realtime-{agents}-{r}",
+            args.timeout,
+            args.tick_timeout,
+            args.ready_timeout,
+            args.interval,
+            args.probe,
+            _launch_extra(args),
+        )
         summaries.append(_launch_summary(run))
         dts.append(float(run["metrics"]["dt"]))
         nominal.append(dts[-1] * len(run["journal_walls"]))
@@ -803,7 +869,7 @@ def realtime_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
     missed = briefs[mid]["missed_pct"]
     summary.update({
         "scenario": args.scenario,
-        "agents": args.realtime_agents,
+        "agents": agents,
         "steps": args.realtime_steps,
         "dt": dts[mid],
         "nominal_loop_s": nominal[mid],
@@ -838,13 +904,17 @@ def _memory_lines(mem: dict[str, Any]) -> list[str]:
     for key, label in (("rss_mb", "VmRSS peak"), ("hwm_mb", "VmHWM"), ("anon_mb", "RssAnon"), ("pss_mb", "PSS")):
         s = a.get(key)
         if s:
-            lines.append(f"  agents {label:<10} min {s['min']:.1f}  median {s['median']:.1f}  max {s['max']:.1f} MB"
-                         f" ({s['n']} agents)")
+            lines.append(
+                f"  agents {label:<10} min {s['min']:.1f}  median {s['median']:.1f}  max {s['max']:.1f} MB"
+                f" ({s['n']} agents)"
+            )
     for role in ("world", "router", "launcher"):
         m = mem.get(role)
         if m:
-            lines.append(f"  {role:<8} VmRSS peak {m['rss_mb']:.1f} MB, VmHWM {m['hwm_mb']:.1f} MB"
-                         + (f", PSS {m['pss_mb']:.1f} MB" if "pss_mb" in m else ""))
+            lines.append(
+                f"  {role:<8} VmRSS peak {m['rss_mb']:.1f} MB, VmHWM {m['hwm_mb']:.1f} MB"
+                + (f", PSS {m['pss_mb']:.1f} MB" if "pss_mb" in m else "")
+            )
     met = "met" if mem["agent_goal_met"] else "NOT met"
     lines.append(f"  goal: agents <= {mem['goal_agent_mb']:g} MB (VmHWM): {met}")
     return lines
@@ -864,8 +934,10 @@ def _launch_lines(s: dict[str, Any]) -> list[str]:
         lines.append("  ticks with misses (tick: agents): " + ", ".join(f"{k}: {n}" for k, n in m["missed_ticks"]))
     lat = s.get("latency")
     if lat:
-        lines.append(f"  control latency, the world's put of a state to its control's arrival (journal): "
-                     f"{_pct(lat['latency_ms'], 'ms')}; {lat['recorded']} on-time controls")
+        lines.append(
+            f"  control latency, the world's put of a state to its control's arrival (journal): "
+            f"{_pct(lat['latency_ms'], 'ms')}; {lat['recorded']} on-time controls"
+        )
     if p:
         lines += [
             f"  control latency after the tick's first state (probe): {_pct(p['latency_ms'], 'ms')}; "
@@ -880,8 +952,10 @@ def _launch_lines(s: dict[str, Any]) -> list[str]:
         f"ms/tick each), router {c['router_s']:.1f} s, launcher {c['launcher_s']:.1f} s",
         f"  cores used: swarm {c['swarm_cores_used']:.2f}, everything else {_f(c['others_cores_used'])} of "
         f"{c['cores']}; machine busy {_f(c['machine_busy_pct'], '.0f')} % (steal {_f(c['steal_pct'], '.1f')} %)",
-        *(f"  {role} CPU by thread: " + ", ".join(f"{name} {pct:.0f} %" for name, pct in share.items())
-          for role, share in c["thread_share_pct"].items()),
+        *(
+            f"  {role} CPU by thread: " + ", ".join(f"{name} {pct:.0f} %" for name, pct in share.items())
+            for role, share in c["thread_share_pct"].items()
+        ),
         *_memory_lines(s["memory"]),
     ]
     if s["leftover_pids"]:
@@ -892,12 +966,16 @@ def _launch_lines(s: dict[str, Any]) -> list[str]:
 def format_table(result: dict[str, Any]) -> str:
     """The figures as text, one section per benchmark."""
     h = result["host"]
-    lines = [f"host: {h['cpus']} CPUs, load average before {h['loadavg_before']}, after {h.get('loadavg_after')}, "
-             f"steal {_f(h.get('steal_pct'), '.1f')} % of the CPU time while it ran; "
-             f"this benchmark's own CPU {_f(h.get('bench_cpu_s'), '.1f')} s; agents' nice +{h.get('agent_nice')}"]
+    lines = [
+        f"host: {h['cpus']} CPUs, load average before {h['loadavg_before']}, after {h.get('loadavg_after')}, "
+        f"steal {_f(h.get('steal_pct'), '.1f')} % of the CPU time while it ran; "
+        f"this benchmark's own CPU {_f(h.get('bench_cpu_s'), '.1f')} s"
+    ]
     if h.get("starved"):
-        lines.append(f"  warning: the host took more than {STARVED_STEAL_PCT:g} % of this machine's CPU time (steal): "
-                     "the swarm ran on less than its cores, and the goals' figures say little")
+        lines.append(
+            f"  warning: the host took more than {STARVED_STEAL_PCT:g} % of this machine's CPU time (steal): "
+            "the swarm ran on less than its cores, and the goals' figures say little"
+        )
     lo = result.get("lockstep")
     if lo:
         lines += [
@@ -914,18 +992,38 @@ def format_table(result: dict[str, Any]) -> str:
             f"  positions, max |launch - simulate|: {', '.join(_f(d, '.3g') for d in lo['max_abs_position_diff'])}",
             *_launch_lines(lo["last_launch"]),
         ]
-    rt = result.get("realtime")
-    if rt:
+    sizes = result.get("realtime") or []
+    if sizes:
+        lines += [
+            "",
+            f"realtime: {sizes[0]['scenario']}, {sizes[0]['steps']} ticks at dt {sizes[0]['dt']:g} s, "
+            f"{sizes[0]['repeat']} run(s) per size; the median run of each size:",
+            "  agents  missed %  (each run)           overruns  tick spacing p50 / p90 / p99 / max ms   "
+            "CPU ms per agent-tick: agents + world + router = swarm",
+        ]
+        for rt in sizes:
+            b = rt["runs"][rt["median_run"]]
+            t, c = b["tick_ms"] or {}, b["per_agent_tick_ms"]
+            each = " / ".join(_f(r["missed_pct"]) for r in rt["runs"])
+            lines.append(
+                f"  {rt['agents']:>6}  {_f(rt['missed_pct_median']):>8}  ({each}){'':<{max(0, 20 - len(each))}} "
+                f"{b['overruns']:>8}  {_f(t.get('p50'), '.1f')} / {_f(t.get('p90'), '.1f')} / "
+                f"{_f(t.get('p99'), '.1f')} / {_f(t.get('max'), '.1f')}{'':<12} "
+                f"{c['agents']:.3f} + {c['world']:.3f} + {c['router']:.3f} = {c['swarm']:.3f}"
+            )
+    for rt in sizes:
         lines += [
             "",
             f"realtime: {rt['scenario']}, {rt['agents']} agents x {rt['steps']} ticks at dt {rt['dt']:g} s "
             f"(nominal {rt['nominal_loop_s']:.1f} s), {rt['repeat']} run(s) one after the other",
-            *(f"  run {r + 1}: missed {_f(b['missed_pct'])} % ({b['misses']} agent-ticks"
-              + (f", from tick {b['first_missed_tick']}" if b["first_missed_tick"] is not None else "")
-              + f"), latency p50 {_f(b['latency_p50_ms'], '.1f')} / p99 {_f(b['latency_p99_ms'], '.1f')} ms, "
-              f"agents' VmHWM max {_f(b['agent_hwm_mb_max'], '.1f')} MB, steal {_f(b['steal_pct'], '.1f')} %"
-              + (" (starved)" if b["starved"] else "")
-              for r, b in enumerate(rt["runs"])),
+            *(
+                f"  run {r + 1}: missed {_f(b['missed_pct'])} % ({b['misses']} agent-ticks"
+                + (f", from tick {b['first_missed_tick']}" if b["first_missed_tick"] is not None else "")
+                + f"), latency p50 {_f(b['latency_p50_ms'], '.1f')} / p99 {_f(b['latency_p99_ms'], '.1f')} ms, "
+                f"agents' VmHWM max {_f(b['agent_hwm_mb_max'], '.1f')} MB, steal {_f(b['steal_pct'], '.1f')} %"
+                + (" (starved)" if b["starved"] else "")
+                for r, b in enumerate(rt["runs"])
+            ),
             f"  the median run (run {rt['median_run'] + 1}) in detail:",
             *_launch_lines(rt),
             f"  goal: missed < {rt['goal_missed_pct']:g} % in the median run: {'met' if rt['goal_met'] else 'NOT met'} "
@@ -935,7 +1033,7 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def _launch_extra(args: argparse.Namespace) -> list[str]:
-    return [] if args.agent_nice is None else ["--agent-nice", str(args.agent_nice)]
+    return []
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -946,27 +1044,59 @@ def _parser() -> argparse.ArgumentParser:
     add("--samples", type=int, default=None, metavar="N", help="override the scenario's target samples")
     add("--lockstep-agents", type=int, default=16, metavar="N", help="agents of the lockstep run (default 16)")
     add("--lockstep-steps", type=int, default=200, metavar="K", help="ticks of the lockstep run (default 200)")
-    add("--repeat", type=int, default=3, metavar="N",
+    add(
+        "--repeat",
+        type=int,
+        default=3,
+        metavar="N",
         help="lockstep and simulate runs each, interleaved; the ratio is of their medians (default 3: "
-             "one pair moves by +-20 %% on a shared machine)")
-    add("--realtime-agents", type=int, default=32, metavar="N", help="agents of the realtime run (default 32)")
+        "one pair moves by +-20 %% on a shared machine)",
+    )
+    add(
+        "--realtime-agents",
+        type=_counts,
+        default=[32, 64, 128],
+        metavar="N[,N...]",
+        help="agents of the realtime runs, one size after the other (default 32,64,128)",
+    )
     add("--realtime-steps", type=int, default=150, metavar="K", help="ticks of the realtime run (default 150)")
-    add("--realtime-repeat", type=int, default=3, metavar="N",
+    add(
+        "--realtime-repeat",
+        type=int,
+        default=3,
+        metavar="N",
         help="realtime runs, one after the other; the goal is judged on the median run's missed share, every run "
-             "is reported (default 3: one run can fall on a stretch where the host takes the cores away)")
+        "is reported (default 3: one run can fall on a stretch where the host takes the cores away)",
+    )
     add("--skip-lockstep", action="store_true", help="no lockstep/simulate runs")
     add("--skip-realtime", action="store_true", help="no realtime run")
-    add("--tick-timeout", type=float, default=10.0, metavar="S",
-        help="launch --tick-timeout (default 10: on a loaded machine a slow tick must not become a miss)")
+    add(
+        "--tick-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="launch --tick-timeout (default 10: on a loaded machine a slow tick must not become a miss)",
+    )
     add("--ready-timeout", type=float, default=300.0, metavar="S", help="launch --ready-timeout (default 300)")
-    add("--agent-nice", type=niceness, default=None, metavar="N", help="launch --agent-nice (default: launch's)")
     add("--timeout", type=float, default=900.0, metavar="S", help="seconds each command may run (default 900)")
     add("--interval", type=float, default=0.5, metavar="S", help="seconds between /proc samples (default 0.5)")
-    add("--probe", action="store_true", help="a zenoh probe beside the realtime run: latency after each tick's first "
-        "state as seen on the router, publish spread, message sizes (it adds load; the lockstep launches never have one)")
+    add(
+        "--probe",
+        action="store_true",
+        help="a zenoh probe beside the realtime run: latency after each tick's first "
+        "state as seen on the router, publish spread, message sizes (it adds load; the lockstep launches never have one)",
+    )
     add("--keep", metavar="DIR", default=None, help="keep the run folders under DIR (must not exist or be empty)")
     add("--json", action="store_true", help="one JSON line instead of the table")
     return p
+
+
+def _counts(text: str) -> list[int]:
+    """``--realtime-agents``: one or more agent counts, comma-separated (checked by :func:`launch_problem`)."""
+    try:
+        return [int(t) for t in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected agent counts like 32,64,128, got {text!r}") from None
 
 
 def launch_problem(args: argparse.Namespace, counts: Sequence[str]) -> str | None:
@@ -978,8 +1108,9 @@ def launch_problem(args: argparse.Namespace, counts: Sequence[str]) -> str | Non
     and ``--keep`` (a folder that does not exist or is empty).
     """
     for name in counts:
-        if getattr(args, name) < 1:
-            return f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}"
+        for value in getattr(args, name) if isinstance(getattr(args, name), list) else [getattr(args, name)]:
+            if value < 1:
+                return f"--{name.replace('_', '-')}: expected a positive integer, got {value}"
     if args.samples is not None and args.samples < 1:
         return f"--samples: expected a positive integer, got {args.samples}"
     for name in ("tick_timeout", "ready_timeout", "timeout", "interval"):
@@ -1003,8 +1134,9 @@ def run_folders(keep: str | None, prefix: str) -> Iterator[Path]:
 
 
 def _check(args: argparse.Namespace) -> str | None:
-    return launch_problem(args, ("lockstep_agents", "lockstep_steps", "realtime_agents", "realtime_steps", "repeat",
-                                 "realtime_repeat"))
+    return launch_problem(
+        args, ("lockstep_agents", "lockstep_steps", "realtime_agents", "realtime_steps", "repeat", "realtime_repeat")
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1015,17 +1147,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"python -m benchmarks.swarm: error: {problem}", file=sys.stderr)
         return 2
     load = [round(v, 2) for v in os.getloadavg()]
-    from rd2oc_swarm.runtime.processes import AGENT_NICE
-
-    nice = AGENT_NICE if args.agent_nice is None else args.agent_nice
-    result: dict[str, Any] = {"host": {"cpus": os.cpu_count(), "loadavg_before": load, "agent_nice": nice}}
+    result: dict[str, Any] = {"host": {"cpus": os.cpu_count(), "loadavg_before": load}}
     _, total0, steal0 = machine_cpu()
     with run_folders(args.keep, "rd2oc-bench-swarm-") as base:
         try:
             if not args.skip_lockstep:
                 result["lockstep"] = lockstep_bench(args, base)
             if not args.skip_realtime:
-                result["realtime"] = realtime_bench(args, base)
+                result["realtime"] = [realtime_bench(args, base, n) for n in args.realtime_agents]
         except BenchError as exc:
             print(f"python -m benchmarks.swarm: {exc}", file=sys.stderr)
             return 1

@@ -45,8 +45,9 @@ class StatusWatcher:
         if self._session is None:
             from rd2oc_swarm.wire import bus
 
-            self._session = bus.open_with_retry(bus.zenoh_config("client", connect=[self.endpoint]),
-                                                wait_s=self.open_wait_s)
+            self._session = bus.open_with_retry(
+                bus.zenoh_config("client", connect=[self.endpoint]), wait_s=self.open_wait_s
+            )
         return self._session
 
     def status(self) -> dict[str, Any] | None:
@@ -60,8 +61,9 @@ class StatusWatcher:
 
         if self._session is None:
             try:
-                self._session = bus.open_with_retry(bus.zenoh_config("client", connect=[self.endpoint]),
-                                                    wait_s=min(self.open_wait_s, 1.0))
+                self._session = bus.open_with_retry(
+                    bus.zenoh_config("client", connect=[self.endpoint]), wait_s=min(self.open_wait_s, 1.0)
+                )
             except bus.BusError:
                 return None
         try:

@@ -92,3 +92,13 @@ def scenario_argv(args: argparse.Namespace) -> list[str]:
         if value is not None:
             out += [f"--{name}", str(value)]
     return out
+
+
+def add_mode_arguments(p: argparse.ArgumentParser) -> None:
+    """``--lockstep`` (the default) or ``--realtime``: the world's clock, as ``args.mode``."""
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep",
+                      help="every tick waits for every agent (default; reproduces simulate)")  # fmt: skip
+    mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime",
+                      help="ticks follow the wall clock, every dt")  # fmt: skip
+    p.set_defaults(mode="lockstep")

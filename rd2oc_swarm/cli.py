@@ -65,8 +65,12 @@ def _add_keys_command(sub: argparse._SubParsersAction) -> None:
     agent.add_argument("--master", required=True, metavar="FILE", help="the swarm's master key file")
     agent.add_argument("--swarm", default="default", metavar="NAME", help="swarm name (default: default)")
     agent.add_argument("--id", required=True, type=_agent_id_arg, metavar="I", help="the agent's id")
-    agent.add_argument("--out", metavar="FILE", default=None,
-                       help="write the key file here (mode 0600; must not exist); default: print it to stdout")
+    agent.add_argument(
+        "--out",
+        metavar="FILE",
+        default=None,
+        help="write the key file here (mode 0600; must not exist); default: print it to stdout",
+    )
     keys.set_defaults(handler=_keys)
 
 
@@ -164,7 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     exp = sub.add_parser(
         "experiment", help="regenerate one of the paper's results (experiment NAME --help)", add_help=False
     )
-    exp.add_argument("name", nargs="?", metavar="NAME", help="bias, descent, objective, timing, trajectories or ablation")
+    exp.add_argument(
+        "name", nargs="?", metavar="NAME", help="bias, descent, objective, timing, trajectories or ablation"
+    )
     exp.set_defaults(handler=_experiment, passthrough=True)
 
     rt = sub.add_parser("router", help="run a zenoh router for swarms (a Python session in router mode)")

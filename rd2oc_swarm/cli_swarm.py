@@ -30,8 +30,12 @@ def _fail(command: str, exc: Exception | str) -> int:
 
 
 def _swarm_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--swarm", default=DEFAULT_SWARM, metavar="NAME",
-                   help=f"swarm name, [A-Za-z0-9_-]{{1,64}} (default: {DEFAULT_SWARM})")
+    p.add_argument(
+        "--swarm",
+        default=DEFAULT_SWARM,
+        metavar="NAME",
+        help=f"swarm name, [A-Za-z0-9_-]{{1,64}} (default: {DEFAULT_SWARM})",
+    )
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
@@ -40,7 +44,9 @@ def _client_args(p: argparse.ArgumentParser) -> None:
 
     _swarm_arg(p)
     add_zenoh_arguments(p)
-    p.add_argument("--timeout", type=seconds, default=3.0, metavar="S", help="seconds to wait for the world's answer (default 3)")
+    p.add_argument(
+        "--timeout", type=seconds, default=3.0, metavar="S", help="seconds to wait for the world's answer (default 3)"
+    )
 
 
 def _point(text: str) -> list[float]:
@@ -68,15 +74,7 @@ def _agent_id(text: str) -> int:
 # ----------------------------------------------------------------- launch
 def _agent_args(args: argparse.Namespace, pieces: frozenset[str]) -> list[str]:
     """The options this launcher passes to each agent it starts."""
-    from .runtime.processes import AGENT_NICE
-
-    out = [] if args.world_timeout is None else ["--world-timeout", str(args.world_timeout)]
-    nice = args.agent_nice
-    if nice is None:
-        nice = AGENT_NICE if {"world", "agents"} <= set(pieces) else 0
-    if nice:
-        out += ["--nice", str(nice)]
-    return out
+    return [] if args.world_timeout is None else ["--world-timeout", str(args.world_timeout)]
 
 
 def _launch(args: argparse.Namespace, rest: list[str]) -> int:
@@ -153,8 +151,8 @@ def _client(command: str, args: argparse.Namespace, work) -> int:
         validate_swarm(args.swarm, "--swarm")
         with _session(args) as session:
             return work(session)
-    except AdminError as exc:
-        print(f"rd2oc-swarm {command}: {exc}", file=sys.stderr)
+    except AdminError as exc:  # its message starts with the verb: "status: no world of swarm ..."
+        print(f"rd2oc-swarm {exc}", file=sys.stderr)
         return 1
     except BusError as exc:
         print(f"rd2oc-swarm {command}: {exc}", file=sys.stderr)
@@ -175,33 +173,25 @@ def _status(args: argparse.Namespace, rest: list[str]) -> int:
 
 
 def _add(args: argparse.Namespace, rest: list[str]) -> int:
-    from .errors import ProtocolError
-    from .runtime.admin import AdminError, admin_request
-    from .wire.protocol import decode_add_reply, encode_add_request
+    from .runtime.admin import ask
+    from .wire import messages
 
     def work(session: Any) -> int:
-        raw = admin_request(session, args.swarm, "add", encode_add_request(args.swarm, args.count, args.at), args.timeout)
-        try:
-            ids = decode_add_reply(raw, args.swarm)
-        except ProtocolError as exc:
-            raise AdminError(f"add: invalid reply: {exc}") from None
-        print("added agents " + " ".join(str(i) for i in ids))
+        reply = ask(session, args.swarm, "add", messages.AddRequest(swarm=args.swarm, count=args.count, at=args.at),
+                    messages.AddReply, args.timeout)  # fmt: skip
+        print("added agents " + " ".join(str(i) for i in reply.ids))
         return 0
 
     return _client("add", args, work)
 
 
 def _kill(args: argparse.Namespace, rest: list[str]) -> int:
-    from .errors import ProtocolError
-    from .runtime.admin import AdminError, admin_request
-    from .wire.protocol import decode_kill_reply, encode_kill_request
+    from .runtime.admin import ask
+    from .wire import messages
 
     def work(session: Any) -> int:
-        raw = admin_request(session, args.swarm, "kill", encode_kill_request(args.swarm, args.ids), args.timeout)
-        try:
-            reply = decode_kill_reply(raw, args.swarm)
-        except ProtocolError as exc:
-            raise AdminError(f"kill: invalid reply: {exc}") from None
+        reply = ask(session, args.swarm, "kill", messages.KillRequest(swarm=args.swarm, ids=list(args.ids)),
+                    messages.KillReply, args.timeout)  # fmt: skip
         if reply.killed:
             print("killed agents " + " ".join(str(i) for i in reply.killed))
         if reply.unknown:
@@ -212,16 +202,11 @@ def _kill(args: argparse.Namespace, rest: list[str]) -> int:
 
 
 def _stop(args: argparse.Namespace, rest: list[str]) -> int:
-    from .errors import ProtocolError
-    from .runtime.admin import AdminError, admin_request, query_status
-    from .wire.protocol import decode_stop_reply, encode_stop_request
+    from .runtime.admin import AdminError, ask, query_status
+    from .wire import messages
 
     def work(session: Any) -> int:
-        raw = admin_request(session, args.swarm, "stop", encode_stop_request(args.swarm), args.timeout)
-        try:
-            decode_stop_reply(raw, args.swarm)
-        except ProtocolError as exc:
-            raise AdminError(f"stop: invalid reply: {exc}") from None
+        ask(session, args.swarm, "stop", messages.StopRequest(swarm=args.swarm), messages.StopReply, args.timeout)
         print(f"swarm {args.swarm!r} stopping")
         if args.wait is None:
             return 0
@@ -248,51 +233,103 @@ def add_swarm_commands(subparsers: Any) -> None:
     subparsers : argparse._SubParsersAction
         What ``ArgumentParser.add_subparsers`` returned.
     """
-    from .argtypes import add_scenario_arguments, niceness, seconds
+    from .argtypes import add_mode_arguments, add_scenario_arguments, seconds
     from .runtime.options import parse_ids, parse_pieces
-    from .runtime.processes import AGENT_NICE
     from .wire.bus import DEFAULT_ENDPOINT, parse_override
 
-    p = subparsers.add_parser("launch", help="run a distributed swarm (router, world, N agents as processes), or one host's share of it")
+    p = subparsers.add_parser(
+        "launch", help="run a distributed swarm (router, world, N agents as processes), or one host's share of it"
+    )
     add_scenario_arguments(p)
     _swarm_arg(p)
     hosts = p.add_argument_group("pieces (one host's share of a swarm spanning several; docs/deploy.md)")
-    hosts.add_argument("--pieces", type=parse_pieces, default=None, metavar="LIST",
-                       help="what to start here: a comma-separated subset of router,world,agents (default: all three)")
-    hosts.add_argument("--ids", type=parse_ids, default=None, metavar="IDS",
-                       help="the agent ids to start here: A-B, 3,4,7 or 0-3,7 (default: 0 .. agents-1)")
-    hosts.add_argument("--connect", action="append", default=None, metavar="EP",
-                       help="without the router piece: the router the world and agents connect to, repeatable")
-    hosts.add_argument("--router-connect", action="append", default=None, metavar="EP",
-                       help="the routers of other hosts that this launcher's router connects to, repeatable")
-    hosts.add_argument("--router-config", default=None, metavar="FILE",
-                       help="zenoh JSON5 configuration of the router (default: --zenoh-config), e.g. deploy/hosts/*.json5")
-    hosts.add_argument("--agent-nice", type=niceness, default=None, metavar="N",
-                       help=f"nice value (0-19) added to the agents this launcher starts (default {AGENT_NICE} when it "
-                            "also starts the world, so that the world, the clock, gets the CPU first; else 0)")
-    hosts.add_argument("--world-timeout", type=seconds, default=None, metavar="S",
-                       help="agents: seconds to wait for a world that went away (a network cut) before exiting (default 10)")
-    p.add_argument("--listen", action="append", default=None, metavar="EP",
-                   help=f"the router's endpoint, repeatable; this host's processes connect to the first "
-                        f"(default: the router config's, else {DEFAULT_ENDPOINT})")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="zenoh JSON5 configuration for every process (the router's too, unless --router-config)")
-    p.add_argument("--zenoh-set", action="append", default=None, type=parse_override, metavar="KEY=JSON5",
-                   help="set one zenoh option in the world and agents, repeatable")
+    hosts.add_argument(
+        "--pieces",
+        type=parse_pieces,
+        default=None,
+        metavar="LIST",
+        help="what to start here: a comma-separated subset of router,world,agents (default: all three)",
+    )
+    hosts.add_argument(
+        "--ids",
+        type=parse_ids,
+        default=None,
+        metavar="IDS",
+        help="the agent ids to start here: A-B, 3,4,7 or 0-3,7 (default: 0 .. agents-1)",
+    )
+    hosts.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="EP",
+        help="without the router piece: the router the world and agents connect to, repeatable",
+    )
+    hosts.add_argument(
+        "--router-connect",
+        action="append",
+        default=None,
+        metavar="EP",
+        help="the routers of other hosts that this launcher's router connects to, repeatable",
+    )
+    hosts.add_argument(
+        "--router-config",
+        default=None,
+        metavar="FILE",
+        help="zenoh JSON5 configuration of the router (default: --zenoh-config), e.g. deploy/hosts/*.json5",
+    )
+    hosts.add_argument(
+        "--world-timeout",
+        type=seconds,
+        default=None,
+        metavar="S",
+        help="agents: seconds to wait for a world that went away (a network cut) before exiting (default 10)",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="EP",
+        help=f"the router's endpoint, repeatable; this host's processes connect to the first "
+        f"(default: the router config's, else {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help="zenoh JSON5 configuration for every process (the router's too, unless --router-config)",
+    )
+    p.add_argument(
+        "--zenoh-set",
+        action="append",
+        default=None,
+        type=parse_override,
+        metavar="KEY=JSON5",
+        help="set one zenoh option in the world and agents, repeatable",
+    )
     p.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep",
-                      help="every tick waits for every agent (default; reproduces simulate)")
-    mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="ticks follow the wall clock")
-    p.set_defaults(mode="lockstep")
-    p.add_argument("--tick-timeout", type=seconds, default=1.0, metavar="S",
-                   help="lockstep: seconds a tick waits for an agent (default 1; keep it below the agents' 2 s lease so a hung agent is counted as missing before it is dropped)")
-    p.add_argument("--ready-timeout", type=seconds, default=60.0, metavar="S",
-                   help="seconds to wait for the world and every agent to be up (default 60)")
+    add_mode_arguments(p)
+    p.add_argument(
+        "--tick-timeout",
+        type=seconds,
+        default=1.0,
+        metavar="S",
+        help="lockstep: seconds a tick waits for an agent (default 1; keep it below the agents' 2 s lease so a hung agent is counted as missing before it is dropped)",
+    )
+    p.add_argument(
+        "--ready-timeout",
+        type=seconds,
+        default=60.0,
+        metavar="S",
+        help="seconds to wait for the world and every agent to be up (default 60)",
+    )
     p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
-    p.add_argument("--key-file", metavar="FILE", default=None,
-                   help="secure profile: the swarm's master key (rd2oc-swarm keys new FILE); the world signs with it, "
-                        "each agent gets its own key file in the run folder's keys/ (default: unsigned messages)")
+    p.add_argument(
+        "--key-file",
+        metavar="FILE",
+        default=None,
+        help="secure profile: the swarm's master key (rd2oc-swarm keys new FILE); the world signs with it, "
+        "each agent gets its own key file in the run folder's keys/ (default: unsigned messages)",
+    )
     p.set_defaults(handler=_launch)
 
     p = subparsers.add_parser("status", help="ask a running swarm's world for its status")
@@ -303,8 +340,13 @@ def add_swarm_commands(subparsers: Any) -> None:
     p = subparsers.add_parser("add", help="add agents to a running swarm")
     _client_args(p)
     p.add_argument("--count", type=int, default=1, metavar="K", help="agents to add (default 1)")
-    p.add_argument("--at", type=_point, default=None, metavar="X,Y,Z",
-                   help="where they start (projected onto the manifold; default: near the scenario's start)")
+    p.add_argument(
+        "--at",
+        type=_point,
+        default=None,
+        metavar="X,Y,Z",
+        help="where they start (projected onto the manifold; default: near the scenario's start)",
+    )
     p.set_defaults(handler=_add)
 
     p = subparsers.add_parser("kill", help="remove agents from a running swarm")
@@ -312,9 +354,13 @@ def add_swarm_commands(subparsers: Any) -> None:
     p.add_argument("ids", type=_agent_id, nargs="+", metavar="ID", help="agent ids")
     p.set_defaults(handler=_kill)
 
-    p = subparsers.add_parser("stop", help="end a running swarm (the world runs a final tick and writes the run folder)")
+    p = subparsers.add_parser(
+        "stop", help="end a running swarm (the world runs a final tick and writes the run folder)"
+    )
     _client_args(p)
-    p.add_argument("--wait", type=seconds, default=None, metavar="S", help="also wait until the world has exited, up to S seconds")
+    p.add_argument(
+        "--wait", type=seconds, default=None, metavar="S", help="also wait until the world has exited, up to S seconds"
+    )
     p.set_defaults(handler=_stop)
 
 

@@ -54,5 +54,9 @@ class TargetFileError(Rd2ocError, ValueError):
     """A target-sample file could not be read or holds invalid samples."""
 
 
+class LedgerError(Rd2ocError, ValueError):
+    """A ledger delta breaks the rules of :class:`~rd2oc_swarm.coverage.delta.Delta`."""
+
+
 class ProtocolError(Rd2ocError, ValueError):
     """A network message failed validation."""

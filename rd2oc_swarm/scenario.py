@@ -158,7 +158,7 @@ class Scenario:
             return manifolds.Sphere(self.manifold["radius"])
         return manifolds.Euclidean(self.manifold["dim"])
 
-    def with_overrides(self, **changes: Any) -> "Scenario":
+    def with_overrides(self, **changes: Any) -> Scenario:
         """A new scenario with some fields replaced, validated again.
 
         Accepted names: ``agents``, ``samples``, ``steps``, ``seed``.
@@ -319,7 +319,10 @@ def _parse_manifold(table: Mapping[str, Any], origin: str) -> dict:
         axes = tuple(_float(a, f"manifold.axes[{i}]", origin, minimum=0.0, strict=True) for i, a in enumerate(axes))
         return {"kind": kind, "axes": axes}
     if kind == "sphere":
-        return {"kind": kind, "radius": _float(table.get("radius", 1.0), "manifold.radius", origin, minimum=0.0, strict=True)}
+        return {
+            "kind": kind,
+            "radius": _float(table.get("radius", 1.0), "manifold.radius", origin, minimum=0.0, strict=True),
+        }
     if kind == "euclidean":
         return {"kind": kind, "dim": _int(table.get("dim", 2), "manifold.dim", origin, minimum=1)}
     raise ConfigError(f"{origin}: manifold.kind: expected ellipsoid, sphere or euclidean, got {kind!r}")

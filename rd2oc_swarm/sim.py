@@ -4,13 +4,17 @@ One tick ``k`` of the method, the same in every mode (in-process here, and the
 distributed swarm, whose world and agents run the same calls):
 
 1. each agent merges what its neighbours shared at tick ``k - 1``
-   (:meth:`AgentController.incoming`, Stage C), in increasing sender id;
+   (:meth:`AgentController.incoming`, Stage C), their deltas joined in
+   increasing sender id;
 2. each agent consumes mass at its position ``x_k`` (Stage B; not at k = 0,
    where nothing has moved yet);
 3. each agent plans ``u_k`` from ``(x_k, v_k)`` (Stage A);
-4. each agent emits its ledger delta (:meth:`AgentController.outgoing`); the
-   world delivers it at tick ``k + 1`` to every agent within communication
-   range at tick ``k`` (geodesic distance between positions ``x_k``);
+4. each agent emits its ledger delta (:meth:`AgentController.outgoing`,
+   against the least versions the agents it heard reported) and its report
+   (:meth:`AgentController.held`); the world delivers the delta at tick
+   ``k + 1`` to every agent within communication range at tick ``k``
+   (geodesic distance between positions ``x_k``), with the least of the
+   reports of all it hears (:class:`Radio`);
 5. the world moves every agent by the paper's update (eq. ``position_update``).
 
 After the last tick the agents consume once more at their final positions, so
@@ -30,8 +34,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .control.rd2oc import AgentController, alpha_for, update
-from .coverage.ledger import LedgerDelta
+from .control.controller import AgentController
+from .control.rd2oc import alpha_for, update
+from .coverage.delta import Delta, ReportTable, Versions, join
 from .coverage.progress import coverage_progress
 from .coverage.targets import (
     Target,
@@ -146,6 +151,41 @@ def neighbours(manifold: Manifold, x: np.ndarray, comm_range: float) -> np.ndarr
     return heard
 
 
+class Radio:
+    """Stage C's exchange in process: who sent what, and what each agent hears next tick.
+
+    Each tick every agent sends :meth:`AgentController.outgoing` against the
+    least versions its senders of the previous tick reported, with its
+    :meth:`AgentController.held` as its own report; an agent hears, at the
+    next tick, the deltas of the agents within range now, joined into one
+    inbox (in increasing sender id). The world process does the same over
+    the network (:mod:`world.core`).
+
+    Parameters
+    ----------
+    n_agents : int
+    """
+
+    def __init__(self, n_agents: int) -> None:
+        self.inboxes: list[Delta] = [Delta.empty()] * n_agents
+        self.since: list[Versions | None] = [None] * n_agents
+        self.reports = ReportTable()
+        self._out: list[Delta] = []
+
+    def send(self, controllers: list[AgentController]) -> list[Delta]:
+        """Every agent's delta for this tick (its report noted)."""
+        self._out = [c.outgoing(self.since[i]) for i, c in enumerate(controllers)]
+        for i, c in enumerate(controllers):
+            self.reports.set(i, c.held())
+        return self._out
+
+    def deliver(self, heard: np.ndarray) -> None:
+        """What each agent hears next tick: the deltas of the agents it hears now (``heard[i, j]``)."""
+        senders = [np.flatnonzero(row).tolist() for row in heard]
+        self.inboxes = [join([self._out[j] for j in s]) for s in senders]
+        self.since = [self.reports.least(s) if s else None for s in senders]
+
+
 def make_controllers(scenario: Scenario, manifold: Manifold, target: Target) -> list[AgentController]:
     """One :class:`AgentController` per agent, with the scenario's alpha convention."""
     return [
@@ -226,20 +266,19 @@ def run(scenario: Scenario, progress: Callable[[int, int], None] | None = None) 
     coverage = np.empty(steps + 1)
     delta_entries = np.empty(steps)
     positions[0], velocities[0] = x, v
-    inboxes: list[list[LedgerDelta]] = [[] for _ in range(n_agents)]
+    radio = Radio(n_agents)
     for k in range(steps + 1):
         for i, c in enumerate(controllers):
-            c.incoming(inboxes[i], check=False)  # deltas made in this process by outgoing()
+            c.incoming(radio.inboxes[i], check=False)  # deltas made in this process by outgoing()
             if k > 0:
                 c.consume(x[i], check=False)
         coverage[k] = coverage_progress(team_belief(controllers), target.weights)
         if k == steps or all(c.done for c in controllers):
             break
         u = np.stack([c.plan(x[i], v[i], check=False).u for i, c in enumerate(controllers)])
-        outgoing = [c.outgoing() for c in controllers]
+        outgoing = radio.send(controllers)
         delta_entries[k] = np.mean([d.n_entries for d in outgoing])
-        heard = neighbours(manifold, x, scenario.comm_range)
-        inboxes = [[outgoing[j] for j in np.flatnonzero(heard[i])] for i in range(n_agents)]
+        radio.deliver(neighbours(manifold, x, scenario.comm_range))
         x, v = update(manifold, x, v, u, scenario.dt)
         positions[k + 1], velocities[k + 1], controls[k] = x, v, u
         if progress is not None:
@@ -287,12 +326,16 @@ def run_metrics(result: SimResult, ground: GroundCost | None = None) -> dict:
     manifold = sc.build_manifold()
     if ground is not None:
         if repr(ground.manifold) != repr(manifold) or not np.array_equal(ground.samples, result.samples):
-            raise ValueError(f"ground: built for {ground.manifold!r} and {ground.n_samples} samples, "
-                             f"not for this run's {manifold!r} and {result.samples.shape[0]} samples")
+            raise ValueError(
+                f"ground: built for {ground.manifold!r} and {ground.n_samples} samples, "
+                f"not for this run's {manifold!r} and {result.samples.shape[0]} samples"
+            )
         manifold = ground.manifold
     visited = result.positions[1:].reshape(-1, manifold.ambient_dim)
     weights = np.broadcast_to(result.alphas, result.positions[1:].shape[:2]).reshape(-1)
-    w2, w2_static = w2_pair(manifold, visited, weights, result.positions[0], result.samples, result.beta0, ground=ground)
+    w2, w2_static = w2_pair(
+        manifold, visited, weights, result.positions[0], result.samples, result.beta0, ground=ground
+    )
     return {
         "scenario": sc.name,
         "description": sc.description,

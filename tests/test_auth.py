@@ -28,7 +28,7 @@ def test_agent_keys_are_hmac_of_the_label_under_the_master():
     # the label written out by hand, as docs/protocol.md gives it
     assert auth.agent_key(MASTER, "s1", 7) == _hmac(MASTER, b"rd2oc/s1/agent/7")
     assert auth.agent_key(MASTER, "default", 0) == _hmac(MASTER, b"rd2oc/default/agent/0")
-    assert auth.agent_key(MASTER, "s1", 7).hex() == _hmac(bytes(range(32)), "rd2oc/s1/agent/7".encode()).hex()
+    assert auth.agent_key(MASTER, "s1", 7).hex() == _hmac(bytes(range(32)), b"rd2oc/s1/agent/7").hex()
 
 
 def test_the_vector_printed_in_docs_protocol_md():
@@ -181,8 +181,9 @@ def test_missing_and_wrong_kind_key_files_are_refused(tmp_path):
 
 # ------------------------------------------------------------------ the keys command
 def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rd2oc_swarm.cli", "keys", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "rd2oc_swarm.cli", "keys", *args], capture_output=True, text=True, cwd=cwd, timeout=60
+    )
 
 
 def test_keys_command_writes_a_master_and_derives_agent_keys(tmp_path):

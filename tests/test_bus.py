@@ -51,7 +51,7 @@ def test_file_settings_are_kept_unless_flags_override_them(tmp_path: Path) -> No
     path = write(
         tmp_path,
         '{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:9001"] }, scouting: { multicast: { enabled: true } },'
-        ' transport: { link: { tx: { lease: 3000 } } } }',
+        " transport: { link: { tx: { lease: 3000 } } } }",
     )
     conf = bus.zenoh_config("router", config_file=path)
     assert get(conf, "mode") == "router"
@@ -70,14 +70,19 @@ def test_file_that_sets_multicast_off_keeps_it_off(tmp_path: Path) -> None:
 
 def test_no_scouting_delay_without_multicast_unless_the_file_sets_one(tmp_path: Path) -> None:
     assert get(bus.zenoh_config("router"), "scouting/delay") == 0
-    assert get(bus.zenoh_config("router", config_file=write(tmp_path, "{ scouting: { delay: 250 } }")), "scouting/delay") == 250
+    assert (
+        get(bus.zenoh_config("router", config_file=write(tmp_path, "{ scouting: { delay: 250 } }")), "scouting/delay")
+        == 250
+    )
     on = write(tmp_path, "{ scouting: { multicast: { enabled: true } } }")
     assert get(bus.zenoh_config("router", config_file=on), "scouting/delay") is None  # zenoh's own default
     assert get(bus.zenoh_config("router", overrides=[("scouting/delay", "100")]), "scouting/delay") == 100
 
 
 def test_overrides_apply_last() -> None:
-    conf = bus.zenoh_config("client", lease_ms=2000, overrides=[("transport/link/tx/lease", "4000"), ("scouting/multicast/enabled", "true")])
+    conf = bus.zenoh_config(
+        "client", lease_ms=2000, overrides=[("transport/link/tx/lease", "4000"), ("scouting/multicast/enabled", "true")]
+    )
     assert get(conf, "transport/link/tx/lease") == 4000
     assert get(conf, "scouting/multicast/enabled") is True
 
@@ -121,7 +126,18 @@ def parse(argv: list[str], **defaults) -> argparse.Namespace:
 
 def test_arguments_are_repeatable_and_reach_the_config(tmp_path: Path) -> None:
     path = write(tmp_path, "{ }")
-    args = parse(["--connect", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2", "--zenoh-config", path, "--zenoh-set", "transport/link/tx/lease=2500"])
+    args = parse(
+        [
+            "--connect",
+            "tcp/127.0.0.1:1",
+            "--connect",
+            "tcp/127.0.0.1:2",
+            "--zenoh-config",
+            path,
+            "--zenoh-set",
+            "transport/link/tx/lease=2500",
+        ]
+    )
     conf = bus.config_from_args(args, "client")
     assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
     assert get(conf, "transport/link/tx/lease") == 2500

@@ -17,7 +17,16 @@ def test_simulate_writes_a_complete_run_folder(tmp_path, capsys):
     assert main(["simulate", "--scenario", "sphere", *SMALL, "--out", str(out)]) == 0
     assert f"run written to {out}" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
-    for key in ("coverage_progress", "w2", "w2_static", "steps", "agents", "samples", "alpha_convention", "wall_seconds"):
+    for key in (
+        "coverage_progress",
+        "w2",
+        "w2_static",
+        "steps",
+        "agents",
+        "samples",
+        "alpha_convention",
+        "wall_seconds",
+    ):
         assert key in metrics
     assert (metrics["agents"], metrics["samples"], metrics["steps"]) == (3, 80, 15)
     assert 0.0 < metrics["coverage_progress"] <= 1.0 and metrics["w2"] > 0
@@ -116,7 +125,18 @@ def test_existing_non_empty_out_is_refused(tmp_path, capsys):
 def test_console_entry_point_runs_as_a_process(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "rd2oc_swarm.cli", "simulate", "--scenario", "flat", *SMALL, "--no-plot", "--out", str(out)],
+        [
+            sys.executable,
+            "-m",
+            "rd2oc_swarm.cli",
+            "simulate",
+            "--scenario",
+            "flat",
+            *SMALL,
+            "--no-plot",
+            "--out",
+            str(out),
+        ],
         capture_output=True,
         text=True,
         timeout=120,

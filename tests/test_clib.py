@@ -14,4 +14,3 @@ def test_a_kernel_that_was_not_built_is_named_with_how_to_build_it():
 
 def test_the_built_kernels_load_with_their_functions():
     assert hasattr(_clib.load("rd2oc_swarm.manifolds._geodesic", "geodesics"), "rd2oc_geo_log")
-    assert hasattr(_clib.load("rd2oc_swarm.coverage._inbox_check", "inbox check"), "rd2oc_inbox_check")

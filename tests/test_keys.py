@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rd2oc_swarm.wire import keys as K
 from rd2oc_swarm.errors import ProtocolError
+from rd2oc_swarm.wire import keys as K
 
 swarms = st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True)
 ids = st.integers(0, K.MAX_AGENT_ID)
@@ -22,7 +22,9 @@ def test_keys_are_spelled_as_the_spec_says() -> None:
     assert K.state_prefix("s1") == "rd2oc/s1/agent/*/state"
     assert K.world_alive_key("s1") == "rd2oc/s1/world/alive"
     assert K.setup_key("s1") == "rd2oc/s1/world/setup"
-    assert [K.admin_key("s1", v) for v in K.ADMIN_VERBS] == [f"rd2oc/s1/admin/{v}" for v in ("status", "add", "kill", "stop")]
+    assert [K.admin_key("s1", v) for v in K.ADMIN_VERBS] == [
+        f"rd2oc/s1/admin/{v}" for v in ("status", "add", "kill", "stop")
+    ]
     assert K.admin_prefix("s1") == "rd2oc/s1/admin/**"
 
 

@@ -33,8 +33,15 @@ def test_ids_are_ranges_and_lists(text, ids):
 
 @pytest.mark.parametrize(
     ("text", "message"),
-    [("", "expected agent ids"), ("a-b", "expected agent ids"), ("-1", "expected agent ids"), ("1,,2", "expected agent ids"),
-     ("3-1", "empty id range '3-1'"), ("0-2,2", "agent id 2 is given twice"), (f"{MAX_AGENT_ID + 1}", "above the largest id")],
+    [
+        ("", "expected agent ids"),
+        ("a-b", "expected agent ids"),
+        ("-1", "expected agent ids"),
+        ("1,,2", "expected agent ids"),
+        ("3-1", "empty id range '3-1'"),
+        ("0-2,2", "agent id 2 is given twice"),
+        (f"{MAX_AGENT_ID + 1}", "above the largest id"),
+    ],
 )
 def test_bad_ids_are_named(text, message):
     with pytest.raises(argparse.ArgumentTypeError, match=message):
@@ -84,15 +91,23 @@ def test_a_share_connects_where_it_is_told(tmp_path):
 
 @pytest.mark.parametrize(
     ("kw", "message"),
-    [({"pieces": {"agents"}}, r"--pieces agents starts no router: give --connect EP, the router the agents join"),
-     ({"pieces": {"world", "agents"}}, "the router the world and agents join"),
-     ({"connect": ["tcp/h:1"]}, "--connect is for a launcher that starts no router"),
-     ({"pieces": {"agents"}, "connect": ["tcp/h:1"], "router_connect": ["tcp/h:2"]}, "--router-connect configures this launcher's router"),
-     ({"pieces": {"world"}, "connect": ["tcp/h:1"], "listen": ["tcp/0.0.0.0:1"]}, "--listen configures"),
-     ({"pieces": {"router"}, "agent_ids": [1]}, "--ids names the agents to start, but --pieces router starts none"),
-     ({"pieces": {"router", "world"}, "agent_args": ["--world-timeout", "9"]}, "--world-timeout is an agents' option"),
-     ({"agent_ids": []}, "--ids: no agent to start"),
-     ({"pieces": set()}, "--pieces: expected some of")],
+    [
+        ({"pieces": {"agents"}}, r"--pieces agents starts no router: give --connect EP, the router the agents join"),
+        ({"pieces": {"world", "agents"}}, "the router the world and agents join"),
+        ({"connect": ["tcp/h:1"]}, "--connect is for a launcher that starts no router"),
+        (
+            {"pieces": {"agents"}, "connect": ["tcp/h:1"], "router_connect": ["tcp/h:2"]},
+            "--router-connect configures this launcher's router",
+        ),
+        ({"pieces": {"world"}, "connect": ["tcp/h:1"], "listen": ["tcp/0.0.0.0:1"]}, "--listen configures"),
+        ({"pieces": {"router"}, "agent_ids": [1]}, "--ids names the agents to start, but --pieces router starts none"),
+        (
+            {"pieces": {"router", "world"}, "agent_args": ["--world-timeout", "9"]},
+            "--world-timeout is an agents' option",
+        ),
+        ({"agent_ids": []}, "--ids: no agent to start"),
+        ({"pieces": set()}, "--pieces: expected some of"),
+    ],
 )
 def test_combinations_that_cannot_work_are_refused(tmp_path, kw, message):
     with pytest.raises(ConfigError, match=message):
@@ -111,11 +126,13 @@ def test_router_listen_prefers_the_command_line_then_the_file(tmp_path):
 
 @pytest.mark.parametrize(
     ("argv", "message"),
-    [(["--pieces", "agents"], "starts no router: give --connect EP"),
-     (["--pieces", "router,agents", "--connect", "tcp/h:1"], "--connect is for a launcher that starts no router"),
-     (["--pieces", "world", "--connect", "tcp/h:1", "--router-connect", "tcp/h:2"], "--router-connect configures"),
-     (["--pieces", "router,world", "--ids", "0-3"], "--ids names the agents to start"),
-     (["--pieces", "router", "--world-timeout", "30"], "--world-timeout is an agents' option")],
+    [
+        (["--pieces", "agents"], "starts no router: give --connect EP"),
+        (["--pieces", "router,agents", "--connect", "tcp/h:1"], "--connect is for a launcher that starts no router"),
+        (["--pieces", "world", "--connect", "tcp/h:1", "--router-connect", "tcp/h:2"], "--router-connect configures"),
+        (["--pieces", "router,world", "--ids", "0-3"], "--ids names the agents to start"),
+        (["--pieces", "router", "--world-timeout", "30"], "--world-timeout is an agents' option"),
+    ],
 )
 def test_launch_refuses_bad_combinations_with_exit_2(tmp_path, capsys, argv, message):
     out = tmp_path / "run"
@@ -127,8 +144,11 @@ def test_launch_refuses_bad_combinations_with_exit_2(tmp_path, capsys, argv, mes
 
 @pytest.mark.parametrize(
     ("argv", "message"),
-    [(["--pieces", "robots"], "unknown piece 'robots'"), (["--ids", "5-2"], "empty id range '5-2'"),
-     (["--world-timeout", "0"], "positive number of seconds")],
+    [
+        (["--pieces", "robots"], "unknown piece 'robots'"),
+        (["--ids", "5-2"], "empty id range '5-2'"),
+        (["--world-timeout", "0"], "positive number of seconds"),
+    ],
 )
 def test_bad_values_are_usage_errors(capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
@@ -175,5 +195,7 @@ def test_a_run_that_ended_before_the_first_status_reply_is_not_a_failure(tmp_pat
     assert ended is not None and ended["phase"] == "finished" and len(errors) == 1
     failed = _supervisor(share, None, {0: _Exited(12, 0), 1: _Exited(13, 3)}, errors)._wait_ready()
     assert failed is None
-    assert errors[1:] == ["launch: agent 1 (pid 13) exited with code 3 before joining; not restarted",
-                          f"launch: every agent started here exited before the swarm was ready (see {tmp_path / 'logs'})"]
+    assert errors[1:] == [
+        "launch: agent 1 (pid 13) exited with code 3 before joining; not restarted",
+        f"launch: every agent started here exited before the swarm was ready (see {tmp_path / 'logs'})",
+    ]

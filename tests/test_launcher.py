@@ -21,8 +21,10 @@ from rd2oc_swarm.runtime.options import client_endpoint
 from rd2oc_swarm.runtime.processes import pid_runs, spawn, stop_processes
 
 # SIGINT's default handler first: a test run started in the background (SIGINT ignored, and inherited) must not change it
-IGNORE = ("import signal, sys, time; signal.signal(signal.SIGINT, signal.default_int_handler); "
-          "[signal.signal(s, signal.SIG_IGN) for s in ({sigs})]; print('up', flush=True); time.sleep(60)")
+IGNORE = (
+    "import signal, sys, time; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "[signal.signal(s, signal.SIG_IGN) for s in ({sigs})]; print('up', flush=True); time.sleep(60)"
+)
 
 
 def _start(tmp_path, sigs: str) -> subprocess.Popen:
@@ -74,8 +76,12 @@ def test_pid_runs_checks_the_command_line(tmp_path):
 
 @pytest.mark.parametrize(
     ("listen", "connect"),
-    [("tcp/0.0.0.0:7447", "tcp/127.0.0.1:7447"), ("tcp/[::]:9000", "tcp/[::1]:9000"),
-     ("tcp/10.0.0.2:7447", "tcp/10.0.0.2:7447"), ("unixsock-stream//tmp/z.sock", "unixsock-stream//tmp/z.sock")],
+    [
+        ("tcp/0.0.0.0:7447", "tcp/127.0.0.1:7447"),
+        ("tcp/[::]:9000", "tcp/[::1]:9000"),
+        ("tcp/10.0.0.2:7447", "tcp/10.0.0.2:7447"),
+        ("unixsock-stream//tmp/z.sock", "unixsock-stream//tmp/z.sock"),
+    ],
 )
 def test_client_endpoint(listen, connect):
     assert client_endpoint(listen) == connect
@@ -83,7 +89,11 @@ def test_client_endpoint(listen, connect):
 
 @pytest.mark.parametrize(
     "argv",
-    [[], ["--scenario", "sphere", "--agents", "3", "--steps", "7", "--seed", "2", "--samples", "50"], ["--scenario", "flat"]],
+    [
+        [],
+        ["--scenario", "sphere", "--agents", "3", "--steps", "7", "--seed", "2", "--samples", "50"],
+        ["--scenario", "flat"],
+    ],
 )
 def test_scenario_options_round_trip(argv):
     p = argparse.ArgumentParser()
@@ -111,7 +121,9 @@ def test_a_router_endpoint_in_use_is_refused_before_anything_starts(tmp_path):
         assert tcp_endpoint_taken(ep)
         assert not tcp_endpoint_taken("udp/127.0.0.1:1") and not tcp_endpoint_taken("tcp/[::1]:7447")
         errors: list[str] = []
-        opts = LaunchOptions(scenario_args=["--steps", "3"], agents=2, swarm="taken", listen=[ep], run_dir=tmp_path / "run")
+        opts = LaunchOptions(
+            scenario_args=["--steps", "3"], agents=2, swarm="taken", listen=[ep], run_dir=tmp_path / "run"
+        )
         assert launch(opts, out=lambda s: None, err=errors.append) == 1
     assert errors and f"the router's endpoint {ep} is in use" in errors[0]
     pids = tmp_path / "run" / "pids.json"

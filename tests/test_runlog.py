@@ -30,8 +30,13 @@ N_DIM = 2
 
 
 def _header():
-    return {"swarm": "s", "mode": "lockstep", "scenario": {}, "samples": pack_array(np.zeros((3, N_DIM))),
-            "beta0": pack_array(np.full(3, 1 / 3))}
+    return {
+        "swarm": "s",
+        "mode": "lockstep",
+        "scenario": {},
+        "samples": pack_array(np.zeros((3, N_DIM))),
+        "beta0": pack_array(np.full(3, 1 / 3)),
+    }
 
 
 def _tick(k, ids, joins=()):
@@ -149,8 +154,8 @@ def test_final_files_of_a_swarm_run_match_simulate(tmp_path, name):
     assert metrics["complete"] and metrics["misses"] == 0 and metrics["ticks"] == sc.steps + 1
     saved, arrays = load_run(tmp_path)
     assert saved == json.loads(json.dumps(metrics))
-    for key, value in run_arrays(ref).items():
-        np.testing.assert_allclose(arrays[key], value, rtol=0, atol=1e-9, err_msg=key)
+    for key, value in run_arrays(ref).items():  # lockstep with every agent answering: sim.run's arrays exactly
+        np.testing.assert_array_equal(arrays[key], value, err_msg=key)
 
 
 def test_a_run_cut_short_loads_and_plots(tmp_path):

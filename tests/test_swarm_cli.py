@@ -24,8 +24,15 @@ def test_the_five_commands_are_added():
 
 @pytest.mark.parametrize(
     "argv",
-    [["launch", "--agents", "0"], ["launch", "--lockstep", "--realtime"], ["add", "--at", "1,x,0"],
-     ["kill"], ["kill", "-1"], ["status", "--timeout", "0"], ["launch", "--scenario", "a", "--config", "b"]],
+    [
+        ["launch", "--agents", "0"],
+        ["launch", "--lockstep", "--realtime"],
+        ["add", "--at", "1,x,0"],
+        ["kill"],
+        ["kill", "-1"],
+        ["status", "--timeout", "0"],
+        ["launch", "--scenario", "a", "--config", "b"],
+    ],
 )
 def test_bad_options_are_usage_errors(argv, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -50,29 +57,10 @@ def test_launch_refuses_a_run_folder_in_use(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(
-    ("pieces", "given", "want"),
-    [
-        ({"router", "world", "agents"}, None, ["--nice", "5"]),
-        ({"world", "agents"}, None, ["--nice", "5"]),
-        ({"agents"}, None, []),  # an agents-only host: no world to make room for
-        ({"router", "world", "agents"}, 0, []),
-        ({"agents"}, 7, ["--nice", "7"]),
-    ],
-)
-def test_launch_lowers_its_agents_priority_only_beside_a_world(pieces, given, want):
-    from argparse import Namespace
-
-    from rd2oc_swarm.cli_swarm import _agent_args
-
-    assert _agent_args(Namespace(world_timeout=None, agent_nice=given), frozenset(pieces)) == want
-
-
-@pytest.mark.parametrize("value", ["-1", "20", "five"])
-def test_launch_refuses_a_bad_agent_niceness(value, capsys):
+def test_launch_refuses_the_removed_agent_niceness(capsys):
     from rd2oc_swarm.cli import main
 
     with pytest.raises(SystemExit) as exc:
-        main(["launch", "--agent-nice", value])
+        main(["launch", "--agent-nice", "5"])
     assert exc.value.code == 2
-    assert "--agent-nice: expected an integer in [0, 19]" in capsys.readouterr().err
+    assert "unrecognized arguments: --agent-nice" in capsys.readouterr().err

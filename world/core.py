@@ -31,6 +31,15 @@ receiver each tick; the agent reports what it knows, ``known``, in its
 controls instead.) An agent that left keeps its mirror: what it consumed
 stays consumed.
 
+Relaying
+--------
+As :class:`rd2oc_swarm.sim.Radio` does in process: the deltas of the agents
+within range of ``i`` at tick ``k`` go to ``i`` at tick ``k + 1``, joined in
+increasing sender id (as the bytes they arrived in: the world never
+re-encodes a delta), with the least of those senders' reports
+(:class:`~rd2oc_swarm.coverage.delta.ReportTable`), which ``i`` builds its
+next delta against.
+
 Agents that join later
 ----------------------
 An agent id beyond the scenario's team (added at run time, or an agent
@@ -50,7 +59,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rd2oc_swarm.control.rd2oc import alpha_for, update
-from rd2oc_swarm.coverage.ledger import LedgerDelta
+from rd2oc_swarm.coverage.delta import Delta, ReportTable, Versions
 from rd2oc_swarm.coverage.progress import coverage_progress
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import Scenario
@@ -61,9 +70,32 @@ from rd2oc_swarm.sim import (
     initial_states,
     neighbours,
 )
+from rd2oc_swarm.wire.messages import EMPTY_DELTA, WireDelta, join_wire
 
 #: Index of the runtime-placement stream in ``default_rng([seed, SPAWN_STREAM, id])``.
 SPAWN_STREAM = 1
+
+
+@dataclass(frozen=True)
+class Inbox:
+    """What one agent hears with its next state.
+
+    Attributes
+    ----------
+    heard : list of int
+        The senders, increasing.
+    delta : WireDelta
+        Their deltas joined, as they arrived.
+    since : Versions or None
+        The least of their reports (None: no sender).
+    """
+
+    heard: list[int]
+    delta: WireDelta
+    since: Versions | None
+
+
+NOTHING_HEARD = Inbox([], EMPTY_DELTA, None)
 
 
 @dataclass
@@ -92,8 +124,8 @@ class Body:
         Ticks it took part in without a control in time.
     killed : bool
         Removed by a kill request; never taken back.
-    inbox : list of (int, LedgerDelta)
-        Deltas to deliver with its next state: ``(sender, delta)`` in increasing sender id.
+    inbox : Inbox
+        What to deliver with its next state.
     late_u : ndarray or None, shape=[n]
         Realtime: a control that arrived after its tick, applied at the next.
     done : bool
@@ -116,7 +148,7 @@ class Body:
     pid: int = 0
     misses: int = 0
     killed: bool = False
-    inbox: list[tuple[int, LedgerDelta]] = field(default_factory=list)
+    inbox: Inbox = field(default_factory=lambda: NOTHING_HEARD)
     late_u: np.ndarray | None = None
     done: bool = False
     known: float | None = None
@@ -128,16 +160,15 @@ class Body:
         return self.set_up and self.alive and not self.killed
 
 
-def mirror_own_row(body: Body, delta: LedgerDelta) -> None:
+def mirror_own_row(body: Body, delta: Delta) -> None:
     """Write the entries of ``body``'s own row that ``delta`` carries into ``body.consumed``.
 
     The largest value per sample is kept: a late delta carrying older
     values changes nothing.
     """
-    own = delta.agents.get(body.id)
-    if own is not None and own.indices.shape[0]:
-        idx = own.indices
-        body.consumed[idx] = np.maximum(body.consumed[idx], own.values)
+    idx, values = delta.entries_of(body.id)
+    if idx.shape[0]:
+        body.consumed[idx] = np.maximum(body.consumed[idx], values)
 
 
 @dataclass
@@ -148,15 +179,21 @@ class Control:
     ----------
     u : ndarray, shape=[n]
         Covariant acceleration, tangent at the agent's ``x_k``.
-    delta : LedgerDelta or None
-        Its outgoing delta (None: nothing to relay).
+    delta : Delta or None
+        Its outgoing delta (None: none came).
+    wire : WireDelta or None
+        The same delta as it arrived, for relaying.
+    held : Versions or None
+        Its report: what its ledger holds.
     relay : bool
         Deliver ``delta`` to the agents in range (False: only the world's
         mirror of the agent's ledger merges it; see :meth:`WorldCore.step`).
     """
 
     u: np.ndarray
-    delta: LedgerDelta | None
+    delta: Delta | None = None
+    wire: WireDelta | None = None
+    held: Versions | None = None
     relay: bool = True
 
 
@@ -232,11 +269,18 @@ class WorldCore:
             self.bodies[i] = self._body(i, x0[i], v0[i], alpha, scenario.capacities[i])
         self.tick = 0
         self.team_belief = self.beta0.copy()
+        self.reports = ReportTable()
 
     # ------------------------------------------------------------- bodies
     def _body(self, i: int, x: np.ndarray, v: np.ndarray, alpha: float, capacity: int) -> Body:
-        return Body(i, np.array(x, dtype=np.float64), np.array(v, dtype=np.float64), float(alpha), int(capacity),
-                    np.zeros_like(self.beta0))
+        return Body(
+            i,
+            np.array(x, dtype=np.float64),
+            np.array(v, dtype=np.float64),
+            float(alpha),
+            int(capacity),
+            np.zeros_like(self.beta0),
+        )
 
     def late_alpha(self) -> tuple[float, int]:
         """``(alpha, capacity)`` of an agent that was not in the scenario's team."""
@@ -292,16 +336,16 @@ class WorldCore:
         return sorted(i for i, b in self.bodies.items() if b.active)
 
     # ------------------------------------------------------------- ticks
-    def take_inbox(self, agent_id: int) -> list[tuple[int, LedgerDelta]]:
-        """The deltas to send with agent ``agent_id``'s next state (emptied)."""
+    def take_inbox(self, agent_id: int) -> Inbox:
+        """What to send with agent ``agent_id``'s next state (emptied)."""
         body = self.bodies[agent_id]
-        inbox, body.inbox = body.inbox, []
+        inbox, body.inbox = body.inbox, NOTHING_HEARD
         return inbox
 
     def step(
         self,
         ids: list[int],
-        inboxes: dict[int, list[tuple[int, LedgerDelta]]],
+        inboxes: dict[int, Inbox],
         controls: dict[int, Control],
         left: set[int] = frozenset(),
         final: bool = False,
@@ -355,11 +399,20 @@ class WorldCore:
             mv = np.array(moving, dtype=np.intp)
             heard = neighbours(m, x[mv], self.scenario.comm_range)
             mv_ids = [ids[a] for a in moving]
-            relayed = [c if c is not None and c.delta is not None and c.relay else None
-                       for c in (controls.get(i) for i in mv_ids)]
+            relayed = [
+                c if c is not None and c.wire is not None and c.relay else None
+                for c in (controls.get(i) for i in mv_ids)
+            ]
+            for i, c in zip(mv_ids, relayed):
+                if c is not None and c.held is not None:
+                    self.reports.set(i, c.held)
             for r, i in enumerate(mv_ids):
-                self.bodies[i].inbox = [(mv_ids[s], relayed[s].delta) for s in np.flatnonzero(heard[r]).tolist()
-                                        if relayed[s] is not None]
+                senders = [s for s in np.flatnonzero(heard[r]).tolist() if relayed[s] is not None]
+                if senders:
+                    heard_ids = [mv_ids[s] for s in senders]
+                    self.bodies[i].inbox = Inbox(
+                        heard_ids, join_wire([relayed[s].wire for s in senders]), self.reports.least(heard_ids)
+                    )
             ii, jj = np.nonzero(np.triu(heard, k=1))
             id_of = np.array(mv_ids, dtype=np.int64)
             heard_pairs = np.stack([id_of[ii], id_of[jj]], axis=1)

@@ -4,7 +4,7 @@ Writing ``metrics.json``, ``trajectory.npz`` and ``trajectories.png``
 (:func:`rd2oc_swarm.runs.runlog.finalize`) needs POT, matplotlib and the metrics
 code, about 1.4 s of imports here. The world forks a :class:`Finalizer`
 before it opens its zenoh session (a fork of a process that holds a session
-hangs, ``shared/notes/zenoh.md``); the child lowers its priority to nice 19,
+hangs); the child lowers its priority to nice 19,
 imports all that while the ticks run (on CPU the world and the agents leave
 idle), and waits, following the journal meanwhile to compute ahead most of
 the W2 metric's ground cost (:mod:`world.prefetch`, a thread under
@@ -14,9 +14,15 @@ with the metrics, or with the error. If the child is gone or fails, the world
 writes the files itself (:meth:`Finalizer.finish` returns None).
 
 The child runs in a session of its own at nice 19 (:func:`rd2oc_swarm.runtime.processes.lower_priority`),
-ignores SIGINT and SIGTERM (the world decides when the run ends) and exits
+ignores SIGINT and SIGTERM (the world decides when the run ends), exits
 when the world closes its pipe without a request (the world ended without
-finishing, or died). It never touches zenoh.
+finishing), and dies with the world (its lifeline:
+:func:`~rd2oc_swarm.runtime.processes.die_with_parent`). It never touches
+zenoh.
+
+Measured (``docs/benchmarks.md``): with the head start and the prefetch a
+16-agent, 200-tick lockstep launch ends about a second sooner after its last
+tick, which is what keeps its wall time within 1.5x of ``simulate``'s.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from rd2oc_swarm.runtime.processes import lower_priority
+from rd2oc_swarm.runtime.processes import LIFELINE_ENV, LIFELINE_SIGNAL, die_with_parent, lower_priority
 
 #: Nice value of the finalizer child: it uses only CPU that nothing else wants.
 FINALIZER_NICE = 19
@@ -43,8 +49,8 @@ def _preload(figure: bool) -> None:
     import ot  # noqa: F401 -- the exact transport of the W2 metric
 
     from rd2oc_swarm import sim  # noqa: F401
-    from rd2oc_swarm.runs import plot, runlog  # noqa: F401
     from rd2oc_swarm.coverage import metrics  # noqa: F401
+    from rd2oc_swarm.runs import plot, runlog  # noqa: F401
 
     if figure:
         plot._pyplot()
@@ -62,17 +68,20 @@ def _read_all(fd: int) -> bytes:
 def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
+    signal.signal(LIFELINE_SIGNAL, signal.SIG_DFL)  # ends it at once if the world dies (armed just below)
+    os.environ[LIFELINE_ENV] = str(os.getppid())
+    die_with_parent()
     # A session of its own, at nice 19 (where the kernel schedules by session, a nice value inside the
     # world's session would only rank it against the world: it would take the world's share when the world waits).
     lower_priority(FINALIZER_NICE, new_session=True)
     try:
         # What the prefetch thread runs, imported here first: no two threads import at once.
         from rd2oc_swarm import scenario  # noqa: F401
+        from rd2oc_swarm.coverage import metrics
         from rd2oc_swarm.runs import runlog  # noqa: F401
-        from rd2oc_swarm.coverage import metrics  # noqa: F401
 
         from .prefetch import Prefetcher
-    except Exception:  # noqa: BLE001 -- the world then writes the files itself
+    except Exception:
         traceback.print_exc()
         return 1
     # The head start before the rest of the imports: its thread computes (mostly in C, without the
@@ -81,7 +90,7 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     prefetcher.start()
     try:
         _preload(figure)
-    except Exception:  # noqa: BLE001 -- the world then writes the files itself
+    except Exception:
         traceback.print_exc()
         prefetcher.stop(STOP_WAIT_S)
         return 1
@@ -91,8 +100,12 @@ def _child(run_dir: Path, figure: bool, requests: int, answers: int) -> int:
     if not raw:
         return 0
     ended = f" (ended early: {prefetcher.error})" if prefetcher.error else ""
-    print(f"rd2oc-world finalizer: W2 ground cost computed ahead for {prefetcher.bins_done} of the "
-          f"{prefetcher.bins_seen} bins visited{ended}", file=sys.stderr, flush=True)
+    print(
+        f"rd2oc-world finalizer: W2 ground cost computed ahead for {prefetcher.bins_done} of the "
+        f"{prefetcher.bins_seen} bins visited{ended}",
+        file=sys.stderr,
+        flush=True,
+    )
     from rd2oc_swarm.errors import Rd2ocError
     from rd2oc_swarm.runs.runlog import finalize
 

@@ -89,7 +89,7 @@ class Prefetcher:
         idle_policy_for_this_thread()
         try:
             self._follow()
-        except Exception as exc:  # noqa: BLE001 -- a head start only; the finalizer computes what is missing
+        except Exception as exc:
             self.error = f"{type(exc).__name__}: {exc}"
 
     def _follow(self) -> None:

@@ -32,8 +32,14 @@ def header_record(core: WorldCore, swarm: str, mode: str) -> dict[str, Any]:
     }
 
 
-def tick_record(core: WorldCore, result: TickResult, events: list[dict[str, Any]], wall: float,
-                rejected_messages: int = 0, latency: list[float | None] | None = None) -> dict[str, Any]:
+def tick_record(
+    core: WorldCore,
+    result: TickResult,
+    events: list[dict[str, Any]],
+    wall: float,
+    rejected_messages: int = 0,
+    latency: list[float | None] | None = None,
+) -> dict[str, Any]:
     """One tick's record (see :mod:`rd2oc_swarm.runs.runlog`).
 
     ``events`` gets a ``join`` event (with ``alpha`` and ``capacity``) for

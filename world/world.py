@@ -18,7 +18,8 @@ One zenoh client session. The world
 - holds the token ``rd2oc/<S>/world/alive`` (agents watch it);
 - at the end writes ``metrics.json``, ``trajectory.npz`` and
   ``trajectories.png`` from the journal, through a child forked before its
-  session that has imported what that needs during the ticks, at nice 19
+  session that has imported what that needs during the ticks, at nice 19,
+  and computed most of the W2 metric's ground cost ahead
   (:mod:`world.finalizer`).
 
 Modes
@@ -34,7 +35,7 @@ onto the tangent plane at the agent's new position; its delta goes into the
 agent's mirror but is not relayed, docs/swarm.md), and a tick the world
 itself could not finish in time (an overrun) shifts the next one.
 
-Every message received is validated (:mod:`rd2oc_swarm.wire.protocol`); one that
+Every message received is validated (:mod:`rd2oc_swarm.wire.messages`); one that
 fails is dropped and counted (``rejected_messages`` in the status). Callbacks
 only queue what arrives; all the world's state lives in the main thread.
 
@@ -50,7 +51,6 @@ it spawns get their own key file (``<run folder>/keys/agent-<i>.key``).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import queue
@@ -62,17 +62,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
-from rd2oc_swarm.argtypes import add_scenario_arguments, scenario_from_args, seconds
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
 from rd2oc_swarm.runs.runlog import JournalWriter, finalize
 from rd2oc_swarm.runtime.events import EventQueue
 from rd2oc_swarm.runtime.processes import (
-    AGENT_NICE,
     agent_command,
-    die_with_parent,
     pid_runs,
     quiet_gc,
     signal_group,
@@ -81,11 +77,11 @@ from rd2oc_swarm.runtime.processes import (
     wait_all,
 )
 from rd2oc_swarm.scenario import Scenario
-from rd2oc_swarm.wire import auth, bus, keys, protocol
-from rd2oc_swarm.wire.bus import NO_SHM
+from rd2oc_swarm.wire import auth, bus, keys, messages
 
-from .core import Body, Control, TickResult, WorldCore
+from .core import NOTHING_HEARD, Body, Control, Inbox, TickResult, WorldCore
 from .finalizer import Finalizer
+from .queries import Queries
 from .recorder import end_record, header_record, tick_record
 
 #: Most events (messages, tokens, queries) queued for the main loop; beyond it they are dropped and counted.
@@ -98,7 +94,7 @@ CHILD_GRACE = 3.0
 PHASES = ("waiting", "running", "finishing", "finished")
 
 
-class World:
+class World(Queries):
     """One run of the world (see the module docstring).
 
     Parameters
@@ -153,8 +149,8 @@ class World:
         keyring: auth.Keyring | None = None,
         use_finalizer: bool = False,
     ) -> None:
-        if mode not in protocol.MODES:
-            raise ConfigError(f"mode: expected one of {list(protocol.MODES)}, got {mode!r}")
+        if mode not in messages.MODES:
+            raise ConfigError(f"mode: expected one of {list(messages.MODES)}, got {mode!r}")
         self.swarm = keys.validate_swarm(swarm)
         self.core = WorldCore(scenario)
         self.scenario = scenario
@@ -169,11 +165,11 @@ class World:
         self.idle_timeout = idle_timeout
         self.figure = figure
         self.spawn_agents = spawn_agents
-        self.use_finalizer = use_finalizer
-        self._finalizer: Finalizer | None = None
         if keyring is not None and keyring.swarm != self.swarm:
             raise ConfigError(f"keyring: made for swarm {keyring.swarm!r}, not {self.swarm!r}")
         self.keyring = keyring
+        self.use_finalizer = use_finalizer
+        self._finalizer: Finalizer | None = None
         self._key_files: list[Path] = []
         self.steps = scenario.steps
         self.n = self.core.n
@@ -186,6 +182,7 @@ class World:
         self.tokens: set[int] = set()
         self.stop_requested: str | None = None
         self.abort = False
+        self.orphaned = False  # its parent died: end at once, the journal only
         self.children: dict[int, subprocess.Popen] = {}
         self.publishers: dict[int, Any] = {}
         self.kill_checks: list[tuple[float, int]] = []
@@ -293,21 +290,24 @@ class World:
                     self._write_end(reason, complete)
         finally:
             self.journal.close()
+        if self.orphaned:
+            self.log(f"{self.stop_requested}: the journal holds every tick; `rd2oc-swarm plot {self.run_dir}` draws it")
+            return 1
         try:
+            t0 = time.monotonic()
             metrics, error = None, None
             if self._finalizer is not None:
-                t0 = time.monotonic()
                 metrics, error = self._finalizer.finish(self._extra_metrics())
-                if metrics is not None:
-                    self.log(f"final files written by the finalizer (pid {self._finalizer.pid}) "
-                             f"in {time.monotonic() - t0:.2f} s")
                 self._finalizer = None
                 if error is not None:
                     raise Rd2ocError(error)
             if metrics is None:
                 metrics = finalize(self.run_dir, self._extra_metrics(), figure=self.figure)
-            self.log(f"run folder written: {self.run_dir} (coverage {metrics['coverage_progress']:.4f}, "
-                     f"ticks {metrics['ticks']}, misses {metrics['misses']}, rejected {metrics['rejected_messages']})")
+            self.log(f"final files written in {time.monotonic() - t0:.2f} s")
+            self.log(
+                f"run folder written: {self.run_dir} (coverage {metrics['coverage_progress']:.4f}, "
+                f"ticks {metrics['ticks']}, misses {metrics['misses']}, rejected {metrics['rejected_messages']})"
+            )
         except Rd2ocError as exc:
             self.log(f"could not write the final files: {exc}")
             return 1
@@ -324,7 +324,9 @@ class World:
 
     def _write_end(self, reason: str, complete: bool) -> None:
         assert self.journal is not None
-        self.journal.append(end_record(self.core, reason, complete, time.monotonic() - self.t_start, self.rejected_messages))
+        self.journal.append(
+            end_record(self.core, reason, complete, time.monotonic() - self.t_start, self.rejected_messages)
+        )
 
     # ================================================================ event handling
     def pump(self, timeout: float) -> None:
@@ -367,8 +369,8 @@ class World:
         if body is None or not body.set_up:
             raise ProtocolError(f"control from agent {agent_id}, which has not asked for its setup")
         if self.keyring is not None:
-            _, payload = protocol.decode_signed(payload, "control", self.swarm, self.keyring.agent, agent_id)
-        msg = protocol.decode_control(payload, self.swarm, agent_id, self.n, n_samples=self.n_samples)
+            _, payload = messages.decode_signed(payload, "control", self.swarm, self.keyring.agent, agent_id)
+        msg = messages.decode_control(payload, self.swarm, agent_id, self.n, self.n_samples)
         tick = self.core.tick
         if msg.tick > tick:
             raise ProtocolError(f"control.tick: {msg.tick} is ahead of the world's tick {tick}")
@@ -385,7 +387,7 @@ class World:
                 self.core.manifold.check_tangent(body.x, u, "u")
             except ValueError as exc:
                 raise ProtocolError(f"control.u of agent {agent_id}: {exc}") from None
-            self.controls[agent_id] = Control(u, msg.delta)
+            self.controls[agent_id] = Control(u, msg.delta, msg.wire, msg.held)
             self.awaiting.discard(agent_id)
             sent = self._sent_at.get(agent_id)
             if arrived is not None and sent is not None:
@@ -440,96 +442,7 @@ class World:
 
     def _reply_err(self, query: Any, message: str) -> None:
         with contextlib.suppress(Exception):
-            query.reply_err(protocol.encode_error(self.swarm, message))
-
-    def _q_setup(self, payload: bytes) -> bytes:
-        if self.keyring is None:
-            agent_id = protocol.decode_setup_request(payload, self.swarm)
-        else:
-            signer, payload = protocol.decode_signed(payload, "setup-request", self.swarm, self.keyring.agent)
-            agent_id = protocol.decode_setup_request(payload, self.swarm)
-            if agent_id != signer:
-                raise ProtocolError(f"setup request: for agent {agent_id}, signed for agent {signer}")
-        body = self.core.bodies.get(agent_id)
-        if body is not None and body.killed:
-            raise ConfigError(f"agent {agent_id} was killed in this run; use another id")
-        body = self.core.place(agent_id)
-        if not body.set_up:
-            body.set_up = True
-            self.tick_events.append({"event": "setup", "id": agent_id})
-        if agent_id in self.tokens and not body.alive:
-            body.alive = True
-        msg = protocol.SetupMsg(
-            swarm=self.swarm, id=agent_id, scenario=self.scenario.source, samples=self.core.samples,
-            beta0=self.core.beta0, alpha=body.alpha, capacity=body.capacity, tick=self.core.tick,
-        )  # fmt: skip
-        return self._sign(protocol.encode_setup(msg), "setup", agent_id)
-
-    def _sign(self, payload: bytes, kind: str, agent_id: int) -> bytes:
-        """``payload`` in a signed envelope for agent ``agent_id`` when the world has keys; as is otherwise."""
-        if self.keyring is None:
-            return payload
-        return protocol.encode_signed(payload, kind, self.swarm, agent_id, self.keyring.agent(agent_id))
-
-    def _q_status(self, payload: bytes) -> bytes:
-        protocol.decode_status_request(payload, self.swarm)
-        agents = [
-            protocol.AgentStatus(id=b.id, pid=b.pid, alive=b.alive and not b.killed, misses=b.misses, x=b.x,
-                                 rejected=b.rejected)
-            for b in self.core.bodies.values()
-            if b.set_up or b.joined_at is not None or b.id in self.children
-        ]
-        reply = protocol.StatusReply(
-            swarm=self.swarm, tick=self.core.tick, mode=self.mode, agents=tuple(agents),
-            rejected_messages=self.rejected_messages, misses=sum(b.misses for b in self.core.bodies.values()),
-            steps=self.steps, run_dir=str(self.run_dir.resolve()), world_pid=os.getpid(),
-        )  # fmt: skip
-        obj = reply.as_dict()
-        obj.update({
-            "phase": self.phase, "late_controls": self.late, "overruns": self.overruns, "dt": self.core.dt,
-            "signed": self.keyring is not None,
-            "coverage": float(1.0 - self.core.team_belief.sum() / self.core.beta0.sum()),
-            # per agent: mass it consumed (the world's mirror of its own row), mass it knows consumed (its report)
-            "ledgers": [
-                {"id": b.id, "own": float(b.consumed.sum()), "known": b.known}
-                for b in self.core.bodies.values() if b.set_up
-            ],
-        })  # fmt: skip
-        return msgpack.packb(obj, use_bin_type=True)
-
-    def _q_add(self, payload: bytes) -> bytes:
-        req = protocol.decode_add_request(payload, self.swarm, self.n)
-        if self.phase in ("finishing", "finished"):
-            raise ConfigError("the run is ending; no agent can join")
-        ids = []
-        for _ in range(req.count):
-            i = self.core.next_free_id()
-            body = self.core.place(i, req.at)
-            ids.append(i)
-            self.tick_events.append({"event": "add", "id": i, "x": body.x.tolist()})
-            if self.spawn_agents:
-                self._spawn_agent(i)
-        self.log(f"add: agents {ids}" + (f" at {req.at.tolist()}" if req.at is not None else ""))
-        return protocol.encode_add_reply(self.swarm, ids)
-
-    def _q_kill(self, payload: bytes) -> bytes:
-        ids = protocol.decode_kill_request(payload, self.swarm)
-        killed, unknown = [], []
-        for i in ids:
-            body = self.core.bodies.get(i)
-            if body is None or body.killed or not (body.set_up or i in self.children):
-                unknown.append(i)
-                continue
-            self._kill(body)
-            killed.append(i)
-        return protocol.encode_kill_reply(self.swarm, killed, unknown)
-
-    def _q_stop(self, payload: bytes) -> bytes:
-        protocol.decode_stop_request(payload, self.swarm)
-        if self.stop_requested is None:
-            self.stop_requested = "stop"
-            self.log("stop requested")
-        return protocol.encode_stop_reply(self.swarm)
+            query.reply_err(messages.error_reply(self.swarm, message))
 
     # ---------------------------------------------------------------- agents
     def _spawn_agent(self, agent_id: int) -> None:
@@ -538,8 +451,14 @@ class World:
             key_file = self.keyring.write_agent_file(self.run_dir / "keys" / f"agent-{agent_id}.key", agent_id)
             self._key_files.append(key_file)
             extra = ["--key-file", str(key_file)]
-        cmd = agent_command(self.swarm, agent_id, self.agent_connect, self.zenoh_config, self.zenoh_set,
-                            [*extra, "--nice", str(AGENT_NICE)])
+        cmd = agent_command(
+            self.swarm,
+            agent_id,
+            self.agent_connect,
+            self.zenoh_config,
+            self.zenoh_set,
+            extra,
+        )
         proc = spawn(cmd, self.run_dir / "logs" / f"agent-{agent_id}.log")
         self.children[agent_id] = proc
         self.core.bodies[agent_id].pid = proc.pid
@@ -552,7 +471,7 @@ class World:
             self.awaiting.discard(body.id)
             self.left.add(body.id)
         if body.alive:
-            self._publish_state(body, self.core.tick, [], final=True)
+            self._publish_state(body, self.core.tick, NOTHING_HEARD, final=True)
         body.alive = False
         self.kill_checks.append((time.monotonic() + self.tick_timeout, body.id))
         self.log(f"kill: agent {body.id}")
@@ -586,8 +505,8 @@ class World:
 
     def _end_children(self) -> None:
         live = [p for p in self.children.values() if p.poll() is None]
-        if live and not wait_all(live, CHILD_GRACE):
-            stop_processes(live)
+        if live and (self.orphaned or not wait_all(live, CHILD_GRACE)):
+            stop_processes(live, timeouts=(0.5, 0.5, 0.5)) if self.orphaned else stop_processes(live)
         for path in self._key_files:  # the run folder keeps no key once its agents are gone
             path.unlink(missing_ok=True)
         if self._key_files:
@@ -606,12 +525,13 @@ class World:
             self.publishers[agent_id] = pub
         return pub
 
-    def _state_payload(self, body: Body, tick: int, inbox: list, final: bool) -> bytes:
-        payload = protocol.encode_state_fields(self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v,
-                                               [s for s, _ in inbox], [d for _, d in inbox], final)
+    def _state_payload(self, body: Body, tick: int, inbox: Inbox, final: bool) -> bytes:
+        payload = messages.encode_state(
+            self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v, final, inbox.heard, inbox.since, inbox.delta
+        )
         return self._sign(payload, "state", body.id)
 
-    def _publish_state(self, body: Body, tick: int, inbox: list, final: bool) -> None:
+    def _publish_state(self, body: Body, tick: int, inbox: Inbox, final: bool) -> None:
         self._publisher(body.id).put(self._state_payload(body, tick, inbox, final))
 
     def _wait_for_team(self) -> bool:
@@ -657,8 +577,16 @@ class World:
     def _record(self, result: TickResult) -> None:
         assert self.journal is not None
         events, self.tick_events = self.tick_events, []
-        self.journal.append(tick_record(self.core, result, events, time.monotonic() - self.t_start, self.rejected_messages,
-                                        latency=[self.latency.get(i) for i in result.ids]))
+        self.journal.append(
+            tick_record(
+                self.core,
+                result,
+                events,
+                time.monotonic() - self.t_start,
+                self.rejected_messages,
+                latency=[self.latency.get(i) for i in result.ids],
+            )
+        )
 
     def _loop(self) -> tuple[str, bool]:
         """The ticks; returns (reason the run ended, whether it reached its last tick)."""
@@ -666,7 +594,7 @@ class World:
         tick_start = time.monotonic()
         while True:
             if self.abort:
-                return "abort", False
+                return self.stop_requested if self.orphaned else "abort", False
             final = self.core.tick >= self.steps or self.stop_requested is not None
             if final:
                 self.phase = "finishing"
@@ -697,7 +625,7 @@ class World:
                 else:
                     tick_start = tick_end
             if self.abort:
-                return "abort", False
+                return self.stop_requested if self.orphaned else "abort", False
             controls = dict(self.controls)
             missed = None
             if self.mode == "realtime" and not final:
@@ -713,81 +641,3 @@ class World:
             self._record(result)
             if final:
                 return (self.stop_requested or "steps"), self.stop_requested is None
-
-
-# ==================================================================== command line
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rd2oc-world", description="The world of a distributed R-D2OC swarm: clock, physics, radio, records.")
-    p.add_argument("--swarm", default="default", help="swarm name, [A-Za-z0-9_-]{1,64} (default: default)")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="run folder (must not exist, or hold nothing but logs/, keys/ and pids.json)")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep", help="wait for every agent each tick (default)")
-    mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="tick with the wall clock every dt")
-    p.set_defaults(mode="lockstep")
-    add_scenario_arguments(p)
-    p.add_argument("--tick-timeout", type=seconds, default=1.0, metavar="S",
-                   help="lockstep: seconds a tick waits for controls (default 1, below the agents' 2 s lease)")
-    p.add_argument("--start-timeout", type=seconds, default=60.0, metavar="S",
-                   help="seconds to wait for the scenario's agents before tick 0 (default 60)")
-    p.add_argument("--idle-timeout", type=seconds, default=60.0, metavar="S",
-                   help="seconds with no agent before the run ends (default 60)")
-    p.add_argument("--lease-ms", type=int, default=bus.AGENT_LEASE_MS, metavar="MS",
-                   help=f"the world's link lease, ms (default {bus.AGENT_LEASE_MS})")
-    p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
-    p.add_argument("--no-spawn", action="store_true", help="add requests place agents but start no process")
-    p.add_argument("--key-file", metavar="FILE", default=None,
-                   help="the swarm's master key (rd2oc-swarm keys new FILE): sign every message and accept only "
-                        "signed ones (default: unsigned)")
-    bus.add_zenoh_arguments(p)
-    return p
-
-
-def _prepare_run_dir(out: str) -> Path:
-    path = Path(out)
-    if path.exists():
-        if not path.is_dir():
-            raise ConfigError(f"--out: {path} exists and is not a folder")
-        if any(c.name not in ("logs", "pids.json", "keys") for c in path.iterdir()):
-            raise ConfigError(f"--out: {path} is not empty; choose a new folder")
-    path.mkdir(parents=True, exist_ok=True)
-    (path / "logs").mkdir(exist_ok=True)
-    return path
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``python -m world`` / ``rd2oc-world``; returns the exit code."""
-    die_with_parent()
-    args = build_parser().parse_args(argv)
-    user_set = list(args.zenoh_set or ())
-    args.zenoh_set = [*NO_SHM, *user_set]  # the user's --zenoh-set comes last and wins
-    try:
-        keys.validate_swarm(args.swarm, "--swarm")
-        scenario = scenario_from_args(args)
-        run_dir = _prepare_run_dir(args.out)
-        conf = bus.config_from_args(args, "client", lease_ms=args.lease_ms)
-        connect = args.connect or (bus.endpoints(conf, "connect/endpoints") if args.zenoh_config else [bus.DEFAULT_ENDPOINT])
-        keyring = None if args.key_file is None else auth.Keyring(auth.read_master(args.key_file), args.swarm)
-        world = World(
-            scenario, args.swarm, run_dir, conf, mode=args.mode, agent_connect=connect,
-            zenoh_config=args.zenoh_config, zenoh_set=user_set, tick_timeout=args.tick_timeout,
-            start_timeout=args.start_timeout, idle_timeout=args.idle_timeout, figure=not args.no_plot,
-            spawn_agents=not args.no_spawn, keyring=keyring, use_finalizer=True,
-        )  # fmt: skip
-    except (Rd2ocError, ValueError) as exc:
-        print(f"rd2oc-world: error: {exc}", file=sys.stderr)
-        return 2
-
-    def on_signal(signum: int, frame: object) -> None:
-        if world.stop_requested is None:
-            world.stop_requested = signal.Signals(signum).name
-        else:
-            world.abort = True
-
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, on_signal)
-    try:
-        return world.run()
-    except bus.BusError as exc:
-        print(f"rd2oc-world: error: {exc}", file=sys.stderr)
-        return 3

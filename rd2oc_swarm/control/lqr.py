@@ -44,7 +44,9 @@ CACHE_SIZE = 128
 
 
 # ------------------------------------------------------------------ validation
-def _validate(alpha: object, dt: object, horizon: object, w_f: object, d: object) -> tuple[float, float, int, float, int]:
+def _validate(
+    alpha: object, dt: object, horizon: object, w_f: object, d: object
+) -> tuple[float, float, int, float, int]:
     return (
         check_positive_real(alpha, "alpha"),
         check_positive_real(dt, "dt"),
@@ -204,7 +206,7 @@ def _recursion_scalar(alpha: float, dt: float, horizon: int, w_f: float) -> tupl
     p, q, r = w_f * alpha, 0.0, 0.0
     ks = []
     ps = [(p, q, r)]
-    for m in range(horizon - 1, -1, -1):
+    for _ in range(horizon - 1, -1, -1):
         m1 = p * g + q * h  # P B
         m2 = q * g + r * h
         s = h + g * m1 + h * m2  # Rbar + B^T P B

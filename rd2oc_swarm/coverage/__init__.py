@@ -10,7 +10,8 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from .ledger import AgentDelta, Ledger, LedgerDelta
+from .delta import Delta, Versions
+from .ledger import Ledger
 from .progress import coverage_progress
 from .targets import (
     Target,
@@ -26,11 +27,11 @@ if TYPE_CHECKING:
 _LAZY = {"GroundCost", "W2Result", "w2", "w2_pair", "w2_result", "w2_static"}
 
 __all__ = [
-    "AgentDelta",
+    "Delta",
     "GroundCost",
     "Ledger",
-    "LedgerDelta",
     "Target",
+    "Versions",
     "W2Result",
     "coverage_progress",
     "load_target",

@@ -122,7 +122,9 @@ class GroundCost:
         ``log_radius / 2``.
     """
 
-    def __init__(self, manifold: Manifold, samples: object, *, k: int = K_NEIGHBOURS, n_helpers: int = N_HELPERS) -> None:
+    def __init__(
+        self, manifold: Manifold, samples: object, *, k: int = K_NEIGHBOURS, n_helpers: int = N_HELPERS
+    ) -> None:
         self.manifold = manifold
         s = manifold.check_point(samples, "samples")
         if s.ndim != 2 or s.shape[0] == 0:
@@ -259,7 +261,11 @@ class GroundCost:
         bad = np.isnan(out)
         if bad.any():
             rows = np.flatnonzero(bad.any(axis=1))
-            via = bound[rows] if bound is not None else self._graph_bound(x[rows], None if node_ids is None else node_ids[rows])
+            via = (
+                bound[rows]
+                if bound is not None
+                else self._graph_bound(x[rows], None if node_ids is None else node_ids[rows])
+            )
             out[rows] = np.where(bad[rows], via, out[rows])
             self.n_fallback += int(bad.sum())
         if not np.all(np.isfinite(out)):
@@ -271,7 +277,7 @@ class GroundCost:
 
     def _exact(self, x: np.ndarray, node_ids: np.ndarray | None, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
         """``exact_pairs(x[ii], samples[jj])``, taken from the prefetched memo where it has the pair."""
-        if node_ids is None or self._memo is None:
+        if node_ids is None or self._memo is None or self._have_memo is None:
             return self.exact_pairs(x[ii], self.samples[jj])
         nodes = node_ids[ii]
         have = self._have_memo[nodes, jj]
@@ -312,14 +318,16 @@ class GroundCost:
         if ids.size == 0:
             return 0
         x = self.nodes[ids]
-        ii, jj, d, self._ahead_margin = self._within_bound(x, ids, cdist(x, self.samples), self._graph_from_nodes(ids),
-                                                           self._ahead_margin)
+        ii, jj, d, self._ahead_margin = self._within_bound(
+            x, ids, cdist(x, self.samples), self._graph_from_nodes(ids), self._ahead_margin
+        )
         self._remember(ids[ii], jj, d)
         self._prefetched[ids] = True
         return int(ids.size)
 
-    def _within_bound(self, x: np.ndarray, node_ids: np.ndarray | None, chord: np.ndarray, bound: np.ndarray,
-                      margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    def _within_bound(
+        self, x: np.ndarray, node_ids: np.ndarray | None, chord: np.ndarray, bound: np.ndarray, margin: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The exact distances of the graph path: ``(ii, jj, d, margin')`` for the pairs ``(x[ii], samples[jj])``.
 
         First the pairs the graph puts within ``log_radius`` (``d <= bound``:
@@ -345,11 +353,12 @@ class GroundCost:
         return max(margin, MARGIN_FACTOR * (float(np.max(bound[long] / d[long])) - 1.0))
 
     def _remember(self, nodes: np.ndarray, jj: np.ndarray, d: np.ndarray) -> None:
-        if self._memo is None:
+        if self._memo is None or self._have_memo is None:
             self._memo = np.empty((self.nodes.shape[0], self.n_samples))
             self._have_memo = np.zeros((self.nodes.shape[0], self.n_samples), dtype=bool)
-        self._memo[nodes, jj] = d
-        self._have_memo[nodes, jj] = True
+        memo, have = self._memo, self._have_memo
+        memo[nodes, jj] = d
+        have[nodes, jj] = True
 
     def _optimistic(self, x: np.ndarray, chord: np.ndarray) -> bool:
         """Whether ``dist`` solves the longest-chord candidate pairs (then it likely solves all).

@@ -45,7 +45,9 @@ def coverage_progress(belief_or_beliefs: object, beta0: object) -> float:
     if beliefs.ndim == 1:
         beliefs = beliefs[None]
     if beliefs.ndim != 2 or beliefs.shape[1] != b0.shape[0]:
-        raise ShapeError(f"belief_or_beliefs: expected shape ({b0.shape[0]},) or (A, {b0.shape[0]}), got {beliefs.shape}")
+        raise ShapeError(
+            f"belief_or_beliefs: expected shape ({b0.shape[0]},) or (A, {b0.shape[0]}), got {beliefs.shape}"
+        )
     if np.any(beliefs < 0):
         raise ValueError(f"belief_or_beliefs: remaining mass must be >= 0, got {float(beliefs.min())!r}")
     excess = beliefs - b0

@@ -228,7 +228,11 @@ def _read_csv(path: Path, n: int) -> np.ndarray:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise TargetFileError(f"{path}: cannot read ({exc})") from None
-    rows = [(line_no, row) for line_no, row in enumerate(csv.reader(io.StringIO(text)), start=1) if any(t.strip() for t in row)]
+    rows = [
+        (line_no, row)
+        for line_no, row in enumerate(csv.reader(io.StringIO(text)), start=1)
+        if any(t.strip() for t in row)
+    ]
     if not rows:
         raise TargetFileError(f"{path}: no samples (empty file)")
     names = _coordinate_names(n)
@@ -272,7 +276,9 @@ def _read_npy(path: Path) -> np.ndarray:
     return arr.astype(np.float64)
 
 
-def load_target(path: str | os.PathLike, manifold: Manifold, atol: float = LOAD_ATOL, name: str | None = None) -> Target:
+def load_target(
+    path: str | os.PathLike, manifold: Manifold, atol: float = LOAD_ATOL, name: str | None = None
+) -> Target:
     """Read target samples from ``.npy`` or ``.csv``.
 
     ``.npy``: a numeric array of shape ``(N, n)``, or ``(N, n + 1)`` with the
@@ -329,7 +335,9 @@ def load_target(path: str | os.PathLike, manifold: Manifold, atol: float = LOAD_
     off = np.linalg.norm(points - projected, axis=1)
     if np.any(off > atol):
         r = int(np.flatnonzero(off > atol)[0])
-        raise TargetFileError(f"{path}: row {r}: point {points[r].tolist()} is {off[r]:.3g} off {manifold!r} (tolerance {atol:g})")
+        raise TargetFileError(
+            f"{path}: row {r}: point {points[r].tolist()} is {off[r]:.3g} off {manifold!r} (tolerance {atol:g})"
+        )
     if data.shape[1] == n + 1:
         weights = data[:, n]
         if np.any(weights < 0):

@@ -51,8 +51,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in EXPERIMENTS:
-        print(f"rd2oc-swarm experiment: error: unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}",
-              file=sys.stderr)
+        print(
+            f"rd2oc-swarm experiment: error: unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}",
+            file=sys.stderr,
+        )
         return 2
     return int(module(name).main(rest) or 0)
 

@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from ..control.rd2oc import AgentController, StageAResult
+from ..control.controller import AgentController
+from ..control.rd2oc import StageAResult
 from ..coverage.metrics import GroundCost, w2_static
 from ..coverage.targets import Target
 from ..manifolds.base import Manifold
@@ -54,8 +55,11 @@ from .common import (
 
 NAME = "ablation"
 VARIANTS = ("rd2oc", "euclidean", "no_stage_c")
-LABELS = {"rd2oc": "R-D²OC", "euclidean": "Euclidean D²OC (curvature-blind, projected)",
-          "no_stage_c": "R-D²OC without Stage C"}
+LABELS = {
+    "rd2oc": "R-D²OC",
+    "euclidean": "Euclidean D²OC (curvature-blind, projected)",
+    "no_stage_c": "R-D²OC without Stage C",
+}
 COLOURS = {"rd2oc": "tab:blue", "euclidean": "tab:red", "no_stage_c": "tab:green"}
 #: Ticks run by every method (the default scenario's R-D²OC team is done after about 425).
 FULL_TICKS = 450
@@ -71,8 +75,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # ================================================================ the Euclidean variant
-def euclidean_control(manifold: Manifold, x: np.ndarray, v: np.ndarray, plans: list[StageAResult],
-                      controllers: list[AgentController], target: Target) -> np.ndarray:
+def euclidean_control(
+    manifold: Manifold,
+    x: np.ndarray,
+    v: np.ndarray,
+    plans: list[StageAResult],
+    controllers: list[AgentController],
+    target: Target,
+) -> np.ndarray:
     """``u_i = k_p (c_i - x_i) - k_v v_i``, ``c_i`` the ambient weighted centroid of agent i's local measure.
 
     Parameters
@@ -141,8 +151,12 @@ def _first_tick(coverage: np.ndarray, level: float) -> int | None:
 def _stats(values: np.ndarray) -> dict[str, Any]:
     """Mean, sd (ddof 1; 0 for one seed), min, max along axis 0."""
     v = np.asarray(values, dtype=float)
-    return {"mean": v.mean(axis=0), "sd": v.std(axis=0, ddof=1) if v.shape[0] > 1 else np.zeros(v.shape[1:]),
-            "min": v.min(axis=0), "max": v.max(axis=0)}
+    return {
+        "mean": v.mean(axis=0),
+        "sd": v.std(axis=0, ddof=1) if v.shape[0] > 1 else np.zeros(v.shape[1:]),
+        "min": v.min(axis=0),
+        "max": v.max(axis=0),
+    }
 
 
 def _figure(res: dict[str, Any], path: Path) -> str:
@@ -159,8 +173,9 @@ def _figure(res: dict[str, Any], path: Path) -> str:
         ax.fill_between(t_ck, w["min"], w["max"], color=COLOURS[v], alpha=0.18, lw=0)
         c = res["coverage"][v]
         bx.plot(t_all, np.asarray(c["mean"]) * 100, "-", color=COLOURS[v], label=LABELS[v])
-        bx.fill_between(t_all, np.asarray(c["min"]) * 100, np.asarray(c["max"]) * 100, color=COLOURS[v], alpha=0.18,
-                        lw=0)
+        bx.fill_between(
+            t_all, np.asarray(c["min"]) * 100, np.asarray(c["max"]) * 100, color=COLOURS[v], alpha=0.18, lw=0
+        )
     ax.axhline(res["w2_static"]["mean"], color="0.4", ls="--", lw=1, label="agents left at their starts")
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("W2, agents' time average up to t vs target (length units)")
@@ -174,8 +189,11 @@ def _figure(res: dict[str, Any], path: Path) -> str:
     bx.grid(True, alpha=0.3)
     bx.legend(loc="lower right", fontsize=7.5)
     sc = res["scenario"]
-    fig.suptitle(f"Ablation on {sc['manifold']['kind']} {tuple(sc['manifold']['axes'])}: {sc['agents']} agents, "
-                 f"{sc['samples']} samples, {res['ticks']} ticks of dt = {dt} s", fontsize=10)
+    fig.suptitle(
+        f"Ablation on {sc['manifold']['kind']} {tuple(sc['manifold']['axes'])}: {sc['agents']} agents, "
+        f"{sc['samples']} samples, {res['ticks']} ticks of dt = {dt} s",
+        fontsize=10,
+    )
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -201,8 +219,9 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
             run = run_variant(scenario, v)
             if ground is None:
                 ground = GroundCost(run.manifold, run.target.samples, n_helpers=128 if quick else 512)
-                statics.append(w2_static(run.manifold, run.positions[0], run.target.samples, run.target.weights,
-                                         ground=ground))
+                statics.append(
+                    w2_static(run.manifold, run.positions[0], run.target.samples, run.target.weights, ground=ground)
+                )
             w2[v].append([run_w2(run, t, ground=ground) for t in checkpoints])
             cov[v].append(_coverage_to(run, ticks))
             ends[v].append(run.ticks)
@@ -245,8 +264,10 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
 
 
 def _summary(r: dict[str, Any]) -> str:
-    parts = [f"{v}: W2 {t['w2_final_mean']:.3f}±{t['w2_final_sd']:.3f}, coverage {t['coverage_final_mean']:.3f}"
-             for v, t in r["table"].items()]
+    parts = [
+        f"{v}: W2 {t['w2_final_mean']:.3f}±{t['w2_final_sd']:.3f}, coverage {t['coverage_final_mean']:.3f}"
+        for v, t in r["table"].items()
+    ]
     return f"ablation after {r['ticks']} ticks, {len(r['seeds'])} seed(s): " + "; ".join(parts)
 
 

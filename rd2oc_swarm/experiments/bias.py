@@ -79,12 +79,19 @@ PAPER_SLOPE = 2.73
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The experiment's options (``--trials``, ``--grid``) after the common ones."""
     add_common_arguments(parser)
-    parser.add_argument("--trials", type=positive_int, metavar="N",
-                        help="trials on the ellipsoid (default 40, quick 6); "
-                        "the sphere gets half as many")
+    parser.add_argument(
+        "--trials",
+        type=positive_int,
+        metavar="N",
+        help="trials on the ellipsoid (default 40, quick 6); the sphere gets half as many",
+    )
     parser.add_argument("--grid", type=positive_int, metavar="N", help="spread values per trial (default 20, quick 8)")
-    parser.add_argument("--independent", type=positive_int, metavar="N",
-                        help="independent clusters of the second protocol (default 200, quick 40)")
+    parser.add_argument(
+        "--independent",
+        type=positive_int,
+        metavar="N",
+        help="independent clusters of the second protocol (default 200, quick 40)",
+    )
 
 
 def _cluster_shape(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -97,8 +104,9 @@ def _cluster_shape(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     return w, rng.dirichlet(np.ones(m))
 
 
-def bias_curve(manifold: Manifold, x0: np.ndarray, w: np.ndarray, pi: np.ndarray, rhos: np.ndarray,
-               tol: float = BARYCENTER_TOL) -> np.ndarray:
+def bias_curve(
+    manifold: Manifold, x0: np.ndarray, w: np.ndarray, pi: np.ndarray, rhos: np.ndarray, tol: float = BARYCENTER_TOL
+) -> np.ndarray:
     """``dist_g(q_tilde_R, q_bar_R)`` for the cluster ``Exp_{x0}(rho w_j)``, for each ``rho``.
 
     Parameters
@@ -143,8 +151,12 @@ def _measure(manifold: Manifold, trials: int, rhos: np.ndarray, rng: np.random.G
 def _independent(manifold: Manifold, count: int, rho_fit_max: float, rng: np.random.Generator) -> dict[str, Any]:
     """The second protocol: one random cluster per point, spread log-uniform in [RHO_MIN, rho_fit_max]."""
     rho = np.exp(rng.uniform(math.log(RHO_MIN), math.log(rho_fit_max), count))
-    bias = np.array([bias_curve(manifold, manifold.random_uniform(1, rng)[0], *_cluster_shape(rng), rho[i:i + 1])[0]
-                     for i in range(count)])
+    bias = np.array(
+        [
+            bias_curve(manifold, manifold.random_uniform(1, rng)[0], *_cluster_shape(rng), rho[i : i + 1])[0]
+            for i in range(count)
+        ]
+    )
     keep = bias > FLOOR
     fit = loglog_fit(rho[keep], bias[keep])
     return {"slope": fit.slope, "slope_ci95": list(fit.slope_ci), "n": fit.n, "fitted_range": list(fit.x_range)}
@@ -225,17 +237,34 @@ def _figure(blocks: list[dict[str, Any]], path: Path) -> str:
         rhos = np.asarray(b["rho_grid"])
         bias = b["_bias"]
         fit = b["_fit"]
-        ax.loglog(np.broadcast_to(rhos, bias.shape).ravel(), bias.ravel(), ".", color="0.65", ms=3,
-                  label=f"trials ({b['trials']} clusters)")
+        ax.loglog(
+            np.broadcast_to(rhos, bias.shape).ravel(),
+            bias.ravel(),
+            ".",
+            color="0.65",
+            ms=3,
+            label=f"trials ({b['trials']} clusters)",
+        )
         ax.loglog(rhos, b["median_bias"], "o", color="tab:blue", ms=4, label="median over trials")
         xs = np.geomspace(*fit.x_range, 50)
         lo, hi = fit.slope_ci
-        ax.loglog(xs, fit.predict(xs), "-", color="tab:red", lw=2,
-                  label=f"OLS fit: slope {fit.slope:.2f} (95% CI {lo:.2f}-{hi:.2f})")
+        ax.loglog(
+            xs,
+            fit.predict(xs),
+            "-",
+            color="tab:red",
+            lw=2,
+            label=f"OLS fit: slope {fit.slope:.2f} (95% CI {lo:.2f}-{hi:.2f})",
+        )
         ref = b["median_bias"][0] * (rhos / rhos[0]) ** THEORY_SLOPE
         ax.loglog(rhos, ref, "--", color="k", lw=1, label="slope 3 (Theorem 1)")
-        ax.axvspan(rhos[0] * 0.9, b["rho_fit_max"], color="tab:green", alpha=0.08,
-                   label=rf"fitted range ($\kappa\rho^2\leq{KAPPA_RHO2_MAX}$)")
+        ax.axvspan(
+            rhos[0] * 0.9,
+            b["rho_fit_max"],
+            color="tab:green",
+            alpha=0.08,
+            label=rf"fitted range ($\kappa\rho^2\leq{KAPPA_RHO2_MAX}$)",
+        )
         ax.set_xlabel(r"target spread $\rho_{\max}=\max_j|\mathrm{Log}_{x_0}q_j|$ (length units)")
         ax.set_ylabel(r"bias $\mathrm{dist}_g(\tilde q_R,\bar q_R)$ (length units)")
         ax.set_title(f"{LABELS[b['_label']]}: {b['manifold']}, $\\kappa$ = {b['kappa']:.3g}")
@@ -260,8 +289,9 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
     independent = args.independent or (40 if args.quick else 200)
     for name, manifold, n in manifolds:
         block = _analyse(name, manifold, rhos, _measure(manifold, n, rhos, rng))
-        block["independent"] = _independent(manifold, independent if name == "ellipsoid" else max(10, independent // 2),
-                                            block["rho_fit_max"], rng)
+        block["independent"] = _independent(
+            manifold, independent if name == "ellipsoid" else max(10, independent // 2), block["rho_fit_max"], rng
+        )
         blocks.append(block)
     figure = _figure(blocks, folder / "bias.png")
     out = {name: {k: v for k, v in b.items() if not k.startswith("_")} for (name, _, _), b in zip(manifolds, blocks)}
@@ -283,9 +313,11 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
 
 def _summary(r: dict[str, Any]) -> str:
     lo, hi = r["slope_ci95"]
-    return (f"bias slope {r['slope']:.3f} (95% CI {lo:.3f}-{hi:.3f}, n {r['n']}, rho {r['fitted_range'][0]:.3g}-"
-            f"{r['fitted_range'][1]:.3g}) on the ellipsoid; sphere {r['sphere']['slope']:.3f}; "
-            f"theory 3, paper {PAPER_SLOPE}")
+    return (
+        f"bias slope {r['slope']:.3f} (95% CI {lo:.3f}-{hi:.3f}, n {r['n']}, rho {r['fitted_range'][0]:.3g}-"
+        f"{r['fitted_range'][1]:.3g}) on the ellipsoid; sphere {r['sphere']['slope']:.3f}; "
+        f"theory 3, paper {PAPER_SLOPE}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -38,8 +38,8 @@ import numpy as np
 
 from .. import sim
 from ..argtypes import non_negative_int, positive_int  # noqa: F401  (positive_int: used by the experiments)
-from ..control.rd2oc import AgentController, StageAResult, update
-from ..coverage.ledger import LedgerDelta
+from ..control.controller import AgentController
+from ..control.rd2oc import StageAResult, update
 from ..coverage.progress import coverage_progress
 from ..coverage.targets import Target
 from ..errors import ConfigError, Rd2ocError
@@ -58,8 +58,9 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """``--quick``, ``--seed S`` and ``--out DIR``, the options of every experiment."""
     parser.add_argument("--quick", action="store_true", help="a small version that runs in seconds (used by the tests)")
     parser.add_argument("--seed", type=non_negative_int, default=0, metavar="S", help="random seed (default 0)")
-    parser.add_argument("--out", metavar="DIR", help="output folder (must not exist or be empty; "
-                        "default runs/experiment-<name>-<time>)")
+    parser.add_argument(
+        "--out", metavar="DIR", help="output folder (must not exist or be empty; default runs/experiment-<name>-<time>)"
+    )
 
 
 def default_out(name: str) -> Path:
@@ -121,8 +122,13 @@ def run_experiment(
     t0 = time.perf_counter()
     try:
         results = compute(args, staging)
-        results = {"experiment": name, "quick": bool(args.quick), "seed": int(args.seed), **results,
-                   "wall_seconds": time.perf_counter() - t0}
+        results = {
+            "experiment": name,
+            "quick": bool(args.quick),
+            "seed": int(args.seed),
+            **results,
+            "wall_seconds": time.perf_counter() - t0,
+        }
         write_json(staging / RESULTS, finite_or_none(results))
         if out.exists():
             out.rmdir()
@@ -272,8 +278,14 @@ Move = Callable[[Manifold, np.ndarray, np.ndarray, np.ndarray, float], tuple[np.
 OnStep = Callable[[int, np.ndarray, np.ndarray, list[StageAResult], np.ndarray, Target], None]
 
 
-def rd2oc_control(manifold: Manifold, x: np.ndarray, v: np.ndarray, plans: list[StageAResult],
-                  controllers: list[AgentController], target: Target) -> np.ndarray:
+def rd2oc_control(
+    manifold: Manifold,
+    x: np.ndarray,
+    v: np.ndarray,
+    plans: list[StageAResult],
+    controllers: list[AgentController],
+    target: Target,
+) -> np.ndarray:
     """R-D²OC's command: each agent's Stage A ``u``, shape=[agents, n]."""
     return np.stack([p.u for p in plans])
 
@@ -360,11 +372,11 @@ def closed_loop(
     coverage = np.empty(steps + 1)
     beliefs = np.empty((steps + 1, target.samples.shape[0])) if record_beliefs else None
     positions[0], velocities[0] = x, v
-    inboxes: list[list[LedgerDelta]] = [[] for _ in range(n_agents)]
+    radio = sim.Radio(n_agents)
     k = 0
     for k in range(steps + 1):
         for i, c in enumerate(controllers):
-            c.incoming(inboxes[i], check=False)
+            c.incoming(radio.inboxes[i], check=False)
             if k > 0:
                 c.consume(x[i], check=False)
         belief = sim.team_belief(controllers)
@@ -376,9 +388,8 @@ def closed_loop(
         plans = [c.plan(x[i], v[i], check=False) for i, c in enumerate(controllers)]
         u = control(manifold, x, v, plans, controllers, target)
         if share:
-            outgoing = [c.outgoing() for c in controllers]
-            heard = sim.neighbours(manifold, x, scenario.comm_range)
-            inboxes = [[outgoing[j] for j in np.flatnonzero(heard[i])] for i in range(n_agents)]
+            radio.send(controllers)
+            radio.deliver(sim.neighbours(manifold, x, scenario.comm_range))
         x_next, v_next = move(manifold, x, v, u, scenario.dt)
         if on_step is not None:
             on_step(k, x, v, plans, x_next, target)
@@ -396,8 +407,9 @@ def closed_loop(
     )
 
 
-def small_scenario(scenario: Scenario, *, agents: int, samples: int, capacity: int, steps: int,
-                   seed: int | None = None) -> Scenario:
+def small_scenario(
+    scenario: Scenario, *, agents: int, samples: int, capacity: int, steps: int, seed: int | None = None
+) -> Scenario:
     """``scenario`` with fewer agents and samples, another capacity and step count (for ``--quick``).
 
     Control parameters other than ``alpha = 1/capacity`` are kept.

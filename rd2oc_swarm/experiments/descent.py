@@ -142,13 +142,18 @@ COLUMNS = ("source", "run", "k", "rv", "r2", "sigma", "dpsi", "speed", "tracking
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The experiment's options (``--runs``) after the common ones."""
     add_common_arguments(parser)
-    parser.add_argument("--runs", type=positive_int, metavar="N",
-                        help="runs of each single-agent source, tracking and approach (default 24, quick 8)")
+    parser.add_argument(
+        "--runs",
+        type=positive_int,
+        metavar="N",
+        help="runs of each single-agent source, tracking and approach (default 24, quick 8)",
+    )
 
 
 # ================================================================ records
-def _record(manifold: Manifold, x: np.ndarray, v: np.ndarray, x_next: np.ndarray,
-            plan: StageAResult) -> tuple[float, float, float, float, float] | None:
+def _record(
+    manifold: Manifold, x: np.ndarray, v: np.ndarray, x_next: np.ndarray, plan: StageAResult
+) -> tuple[float, float, float, float, float] | None:
     """``(<r, v>, |r|^2, sigma, Delta Psi, |v|)`` of one step toward ``q_tilde``; None where not exact."""
     if plan.braking or bool(np.any(plan.far)):
         return None
@@ -184,8 +189,9 @@ def _cluster(manifold: Manifold, centre: np.ndarray, offsets: np.ndarray, frame:
     return manifold.exp(np.broadcast_to(centre, tangents.shape), tangents, check=False)
 
 
-def _tracking_runs(manifold: Manifold, scenario: Scenario, lqr: LQRSolution, runs: int, steps: int,
-                   rng: np.random.Generator) -> tuple[list[tuple], int]:
+def _tracking_runs(
+    manifold: Manifold, scenario: Scenario, lqr: LQRSolution, runs: int, steps: int, rng: np.random.Generator
+) -> tuple[list[tuple], int]:
     """Step records of ``runs`` tracking runs (columns :data:`COLUMNS`); and the skipped count."""
     alpha = alpha_for(scenario.alpha_convention, scenario.capacities, 0)
     beta = np.full(CLUSTER_SIZE, alpha / CLUSTER_SIZE)
@@ -215,8 +221,9 @@ def _tracking_runs(manifold: Manifold, scenario: Scenario, lqr: LQRSolution, run
     return rows, skipped
 
 
-def _approach_runs(manifold: Manifold, scenario: Scenario, lqr: LQRSolution, runs: int, steps: int,
-                   rng: np.random.Generator) -> tuple[list[tuple], int]:
+def _approach_runs(
+    manifold: Manifold, scenario: Scenario, lqr: LQRSolution, runs: int, steps: int, rng: np.random.Generator
+) -> tuple[list[tuple], int]:
     """Step records of ``runs`` runs from rest toward fixed clusters; and the skipped count."""
     alpha = alpha_for(scenario.alpha_convention, scenario.capacities, 0)
     beta = np.full(CLUSTER_SIZE, alpha / CLUSTER_SIZE)
@@ -251,8 +258,9 @@ def _team_run(scenario: Scenario):
     rows: list[tuple] = []
     skipped = [0]
 
-    def on_step(k: int, x: np.ndarray, v: np.ndarray, plans: list[StageAResult], x_next: np.ndarray,
-                target: Target) -> None:
+    def on_step(
+        k: int, x: np.ndarray, v: np.ndarray, plans: list[StageAResult], x_next: np.ndarray, target: Target
+    ) -> None:
         manifold = plans[0].manifold
         for i, p in enumerate(plans):
             if p.braking:
@@ -360,13 +368,15 @@ def _bins(rho: np.ndarray, bound: np.ndarray, aligned: np.ndarray, n_bins: int) 
     for b in range(n_bins):
         lo, hi = float(edges[b]), float(edges[b + 1])
         m = (rho >= lo) & ((rho <= hi) if b == n_bins - 1 else (rho < hi))
-        bins.append({
-            "rho_lo": lo,
-            "rho_hi": hi,
-            "steps": int(np.count_nonzero(m)),
-            "fraction_bound_holds": float(bound[m].mean()) if m.any() else None,
-            "fraction_aligned": float(aligned[m].mean()) if m.any() else None,
-        })
+        bins.append(
+            {
+                "rho_lo": lo,
+                "rho_hi": hi,
+                "steps": int(np.count_nonzero(m)),
+                "fraction_bound_holds": float(bound[m].mean()) if m.any() else None,
+                "fraction_aligned": float(aligned[m].mean()) if m.any() else None,
+            }
+        )
     return bins
 
 
@@ -436,19 +446,23 @@ def analyse(steps: dict[str, np.ndarray], dt: float, n_bins: int, kappa: float) 
     for s, name in enumerate(SOURCES):
         m = source == s
         missed = m & inside & aligned & ~bound
-        per_source[name] = {"steps": int(np.count_nonzero(m)),
-                            "rho_range": [float(rho[m].min()), float(rho[m].max())] if m.any() else None,
-                            "fraction_spread_condition": _share(spread_ok, m),
-                            "fraction_receding": _share(rv < 0, m),
-                            **_shares(m & inside, aligned, bound),
-                            "aligned_bound_fails": int(np.count_nonzero(missed)),
-                            "aligned_bound_fails_within_one_step": int(np.count_nonzero(missed & within_one_step))}
-    per_source["tracking"].update({
-        "startup_steps": int(np.count_nonzero(tracking & ~steps["tracking"])),
-        "spread_condition_fails": int(np.count_nonzero(tracking & steps["tracking"] & ~spread_ok)),
-        "covered_steps": int(np.count_nonzero(covered)),
-        "share_excluded": float(1.0 - np.count_nonzero(covered) / np.count_nonzero(tracking)),
-    })
+        per_source[name] = {
+            "steps": int(np.count_nonzero(m)),
+            "rho_range": [float(rho[m].min()), float(rho[m].max())] if m.any() else None,
+            "fraction_spread_condition": _share(spread_ok, m),
+            "fraction_receding": _share(rv < 0, m),
+            **_shares(m & inside, aligned, bound),
+            "aligned_bound_fails": int(np.count_nonzero(missed)),
+            "aligned_bound_fails_within_one_step": int(np.count_nonzero(missed & within_one_step)),
+        }
+    per_source["tracking"].update(
+        {
+            "startup_steps": int(np.count_nonzero(tracking & ~steps["tracking"])),
+            "spread_condition_fails": int(np.count_nonzero(tracking & steps["tracking"] & ~spread_ok)),
+            "covered_steps": int(np.count_nonzero(covered)),
+            "share_excluded": float(1.0 - np.count_nonzero(covered) / np.count_nonzero(tracking)),
+        }
+    )
     theory = c1 / (4.0 * c2 * kappa * max(1.0, GAMMA) ** 3) if c2 > 0 and kappa > 0 else None
     ratio = rv[covered] / r2[covered]
     return {
@@ -463,13 +477,22 @@ def analyse(steps: dict[str, np.ndarray], dt: float, n_bins: int, kappa: float) 
         "fraction_bound_holds_all_steps": _share(bound, inside),
         "steps": int(source.shape[0]),
         "steps_covered": int(np.count_nonzero(covered)),
-        "alignment_ratio_quantiles": {f"q{int(q * 100):02d}": float(np.quantile(ratio, q))
-                                      for q in (0.01, 0.05, 0.25, 0.5, 0.75, 0.95)},
+        "alignment_ratio_quantiles": {
+            f"q{int(q * 100):02d}": float(np.quantile(ratio, q)) for q in (0.01, 0.05, 0.25, 0.5, 0.75, 0.95)
+        },
         "rho_range_covered": [float(rho[covered].min()), float(rho[covered].max())],
         "bins": bins,
         "sources": per_source,
-        "_arrays": {"rho": rho, "r2": r2, "rate": -dpsi / dt, "bound": bound, "aligned": aligned,
-                    "covered": covered, "source": source, "tracking": steps["tracking"]},
+        "_arrays": {
+            "rho": rho,
+            "r2": r2,
+            "rate": -dpsi / dt,
+            "bound": bound,
+            "aligned": aligned,
+            "covered": covered,
+            "source": source,
+            "tracking": steps["tracking"],
+        },
     }
 
 
@@ -498,29 +521,64 @@ def _figure(res: dict[str, Any], path: Path) -> str:
 
     for label, m, colour, alpha, z in _groups(a):
         down, up = m & (rate > 0), m & (rate <= 0)
-        ax.loglog(rho[down] ** 2, rate[down], "o", ms=2.2, color=colour, alpha=alpha, mec="none", zorder=z,
-                  label=f"{label}: descent ({np.count_nonzero(down)})")
+        ax.loglog(
+            rho[down] ** 2,
+            rate[down],
+            "o",
+            ms=2.2,
+            color=colour,
+            alpha=alpha,
+            mec="none",
+            zorder=z,
+            label=f"{label}: descent ({np.count_nonzero(down)})",
+        )
         if up.any():
-            ax.loglog(rho[up] ** 2, np.maximum(-rate[up], 1e-12), "x", ms=2.6, color=colour, alpha=alpha,
-                      zorder=z, label=f"{label}: ascent, $|$rate$|$ ({np.count_nonzero(up)})")
+            ax.loglog(
+                rho[up] ** 2,
+                np.maximum(-rate[up], 1e-12),
+                "x",
+                ms=2.6,
+                color=colour,
+                alpha=alpha,
+                zorder=z,
+                label=f"{label}: ascent, $|$rate$|$ ({np.count_nonzero(up)})",
+            )
     xs = np.geomspace(max(float((rho**2).min()), 1e-6), float((rho**2).max()), 60)
-    ax.loglog(xs, c7 * xs, "k-", lw=1.8, zorder=6,
-              label=rf"bound $C_7\rho^2$, $C_7=c_1/2$ = {c7:.3f} (the test is $C_7|r_k|^2$, see (b))")
+    ax.loglog(
+        xs,
+        c7 * xs,
+        "k-",
+        lw=1.8,
+        zorder=6,
+        label=rf"bound $C_7\rho^2$, $C_7=c_1/2$ = {c7:.3f} (the test is $C_7|r_k|^2$, see (b))",
+    )
     ax.loglog(xs, c1 * xs, "k:", lw=1.2, zorder=6, label=rf"$c_1\rho^2$, $c_1$ = {c1:.3f} ($c_2$ = {res['c2']:.3f})")
-    ax.axvspan(xs[0], star**2, color="tab:green", alpha=0.08, zorder=0,
-               label=rf"$\rho_k\leq\rho^*$ = {star:.2f}{censored}")
+    ax.axvspan(
+        xs[0], star**2, color="tab:green", alpha=0.08, zorder=0, label=rf"$\rho_k\leq\rho^*$ = {star:.2f}{censored}"
+    )
     ax.set_xlabel(r"$\rho_k^2=\max(|r_k|,\sigma_k)^2$ (length units$^2$)")
     ax.set_ylabel(r"descent rate $-\Delta\Psi_k/\Delta t$ (length units$^2$/s)")
-    ax.set_title(rf"(a) descent rate against $\rho_k^2$ ($c_1$ = {c1:.2f}, paper 1.40; "
-                 rf"$\rho^*$ {star:.2f}, paper 4.1)")
+    ax.set_title(
+        rf"(a) descent rate against $\rho_k^2$ ($c_1$ = {c1:.2f}, paper 1.40; "
+        rf"$\rho^*$ {star:.2f}, paper 4.1)"
+    )
     ax.grid(True, which="both", alpha=0.25)
     ax.set_ylim(bottom=max(float(np.quantile(np.abs(rate[rate != 0]), 0.01)), 1e-8))
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, fontsize=6.5, markerscale=2)
 
     norm = rate / r2
     for label, m, colour, alpha, z in _groups(a):
-        nx.semilogx(rho[m], norm[m], "o", ms=2.0, color=colour, alpha=alpha, mec="none", zorder=z,
-                    label=f"{label} ({np.count_nonzero(m)})")
+        nx.semilogx(
+            rho[m],
+            norm[m],
+            "o",
+            ms=2.0,
+            color=colour,
+            alpha=alpha,
+            mec="none",
+            zorder=z,
+            label=f"{label} ({np.count_nonzero(m)})",
+        )
     nx.axhline(c7, color="k", lw=1.6, zorder=6, label=rf"bound: $C_7$ = {c7:.3f}")
     nx.axhline(c1, color="k", ls=":", lw=1.2, zorder=6, label=rf"$c_1$ = {c1:.3f} (alignment as $\rho\to 0$)")
     nx.axhline(0.0, color="0.3", lw=0.6, zorder=5)
@@ -530,15 +588,19 @@ def _figure(res: dict[str, Any], path: Path) -> str:
     nx.set_ylim(min(float(lo), -1.0) * 1.2, max(float(hi), 2.0 * c1) * 1.2)
     nx.set_xlabel(r"$\rho_k$ (length units)")
     nx.set_ylabel(r"$-\Delta\Psi_k/(\Delta t\,|r_k|^2)$ (1/s), symlog")
-    nx.set_title("(b) descent rate per unit $|r_k|^2$: the bound holds above the $C_7$ line "
-                 "(0.5-99.5 % of steps shown)", fontsize=8.5)
+    nx.set_title(
+        "(b) descent rate per unit $|r_k|^2$: the bound holds above the $C_7$ line (0.5-99.5 % of steps shown)",
+        fontsize=8.5,
+    )
     nx.grid(True, which="both", alpha=0.25)
     nx.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, fontsize=6.5, markerscale=2)
 
     bins = res["bins"]
     centres = np.array([math.sqrt(b["rho_lo"] * b["rho_hi"]) if b["rho_lo"] > 0 else b["rho_hi"] / 2 for b in bins])
-    for key, colour, label in (("fraction_bound_holds", "tab:blue", "bound holds"),
-                               ("fraction_aligned", "tab:cyan", "aligned (Assumption 2)")):
+    for key, colour, label in (
+        ("fraction_bound_holds", "tab:blue", "bound holds"),
+        ("fraction_aligned", "tab:cyan", "aligned (Assumption 2)"),
+    ):
         vals = np.array([np.nan if b[key] is None else b[key] for b in bins])
         bx.semilogx(centres, vals, "o-", color=colour, ms=4, label=f"tracking phase: {label}")
     bx.axhline(BIN_PASS, color="k", ls="--", lw=1, label=f"{BIN_PASS:.0%}")
@@ -546,13 +608,21 @@ def _figure(res: dict[str, Any], path: Path) -> str:
     for name, colour in (("approach", _COLOURS["approach"]), ("team", _COLOURS["team"])):
         s = res["sources"][name]
         if s["fraction_bound_holds"] is not None:
-            bx.axhline(s["fraction_bound_holds"], color=colour, ls=":", lw=1.4,
-                       label=f"{name}: bound holds, all steps inside $\\rho^*$ ({s['fraction_bound_holds']:.0%})")
+            bx.axhline(
+                s["fraction_bound_holds"],
+                color=colour,
+                ls=":",
+                lw=1.4,
+                label=f"{name}: bound holds, all steps inside $\\rho^*$ ({s['fraction_bound_holds']:.0%})",
+            )
     bx.set_ylim(0, 1.05)
     bx.set_xlabel(r"$\rho_k$ (length units), equal-count bins of the tracking phase")
     bx.set_ylabel("share of steps")
-    bx.set_title(f"(c) inside $\\rho^*$: bound on {res['fraction_bound_holds']:.1%} of covered steps, "
-                 f"aligned {res['fraction_aligned']:.1%}", fontsize=8.5)
+    bx.set_title(
+        f"(c) inside $\\rho^*$: bound on {res['fraction_bound_holds']:.1%} of covered steps, "
+        f"aligned {res['fraction_aligned']:.1%}",
+        fontsize=8.5,
+    )
     bx.grid(True, which="both", alpha=0.25)
     bx.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=1, fontsize=6.5)
     fig.tight_layout()
@@ -575,8 +645,13 @@ def _c1_by_horizon(base: Scenario, manifold: Manifold, runs: int, steps: int, se
         r = np.sqrt(t["r2"])
         cov = t["tracking"] & (t["sigma"] <= GAMMA * r)
         k_p, k_v = lqr.first_gain_scalars
-        entry: dict[str, Any] = {"k_p": k_p, "k_v": k_v, "gain_ratio": k_p / k_v,
-                                 "damping_ratio": k_v / (2.0 * math.sqrt(k_p)), "covered_steps": int(cov.sum())}
+        entry: dict[str, Any] = {
+            "k_p": k_p,
+            "k_v": k_v,
+            "gain_ratio": k_p / k_v,
+            "damping_ratio": k_v / (2.0 * math.sqrt(k_p)),
+            "covered_steps": int(cov.sum()),
+        }
         if cov.any():
             c1, c2 = alignment_constants(t["rv"][cov], t["r2"][cov], np.maximum(r, t["sigma"])[cov], kappa)
             entry.update({"c1": c1, "c2": c2, "median_alignment_ratio": float(np.median(t["rv"][cov] / t["r2"][cov]))})
@@ -594,21 +669,38 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
     manifold = base.build_manifold()
     kappa = float(manifold.curvature_bound())
     lqr = _lqr(base, manifold, base.horizon)
-    tracking, tracking_skipped = _tracking_runs(manifold, base, lqr, runs, track_steps,
-                                                np.random.default_rng((args.seed, 0)))
-    approach, approach_skipped = _approach_runs(manifold, base, lqr, runs, fixed_steps,
-                                                np.random.default_rng((args.seed, 1)))
+    tracking, tracking_skipped = _tracking_runs(
+        manifold, base, lqr, runs, track_steps, np.random.default_rng((args.seed, 0))
+    )
+    approach, approach_skipped = _approach_runs(
+        manifold, base, lqr, runs, fixed_steps, np.random.default_rng((args.seed, 1))
+    )
     team_scenario = base
     if quick:
         team_scenario = small_scenario(base, agents=3, samples=150, capacity=base.capacities[0], steps=60)
     team, team_skipped, team_run = _team_run(team_scenario)
     res = analyse(steps_table(tracking + approach + team), base.dt, 5 if quick else 10, kappa)
     src = res["sources"]
-    src["tracking"].update({"runs": runs, "steps_per_run": track_steps, "skipped": tracking_skipped,
-                            "target_speed": [S_MIN, S_MAX], "cluster_size": CLUSTER_SIZE, "cluster_sd": CLUSTER_SD})
-    src["approach"].update({"runs": runs, "steps_per_run": fixed_steps, "skipped": approach_skipped,
-                            "start_distance": [D_MIN, D_MAX], "cluster_size": CLUSTER_SIZE,
-                            "cluster_sd": CLUSTER_SD})
+    src["tracking"].update(
+        {
+            "runs": runs,
+            "steps_per_run": track_steps,
+            "skipped": tracking_skipped,
+            "target_speed": [S_MIN, S_MAX],
+            "cluster_size": CLUSTER_SIZE,
+            "cluster_sd": CLUSTER_SD,
+        }
+    )
+    src["approach"].update(
+        {
+            "runs": runs,
+            "steps_per_run": fixed_steps,
+            "skipped": approach_skipped,
+            "start_distance": [D_MIN, D_MAX],
+            "cluster_size": CLUSTER_SIZE,
+            "cluster_sd": CLUSTER_SD,
+        }
+    )
     src["team"].update({"skipped": team_skipped, "ticks": team_run.ticks, "scenario": scenario_summary(team_scenario)})
     k_p, k_v = lqr.first_gain_scalars
     sweep_runs = max(2, runs // 2)
@@ -621,9 +713,16 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
         "gamma": GAMMA,
         "align_share": ALIGN_SHARE,
         "bin_pass": BIN_PASS,
-        "control": {"dt": base.dt, "horizon": base.horizon, "w_f": base.w_f,
-                    "alpha": alpha_for(base.alpha_convention, base.capacities, 0), "k_p": k_p, "k_v": k_v,
-                    "gain_ratio": k_p / k_v, "damping_ratio": k_v / (2.0 * math.sqrt(k_p))},
+        "control": {
+            "dt": base.dt,
+            "horizon": base.horizon,
+            "w_f": base.w_f,
+            "alpha": alpha_for(base.alpha_convention, base.capacities, 0),
+            "k_p": k_p,
+            "k_v": k_v,
+            "gain_ratio": k_p / k_v,
+            "damping_ratio": k_v / (2.0 * math.sqrt(k_p)),
+        },
         "c1_by_horizon": {"runs": sweep_runs, "steps_per_run": track_steps, "horizons": by_horizon},
         "paper": PAPER,
         "figures": [figure],
@@ -633,12 +732,14 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
 def _summary(r: dict[str, Any]) -> str:
     star = f"{r['rho_star']:.2f}" + (" (censored)" if r["rho_star_censored"] else "")
     s = r["sources"]
-    return (f"descent c1 {r['c1']:.3f} c2 {r['c2']:.3f} C7 {r['C7']:.3f} rho* {star}: bound holds on "
-            f"{r['fraction_bound_holds']:.3f} of the covered tracking steps inside rho* "
-            f"(aligned {r['fraction_aligned']:.3f}; {s['tracking']['share_excluded']:.3f} of tracking steps excluded); "
-            f"all steps {r['fraction_bound_holds_all_steps']:.3f}, "
-            f"approach {s['approach']['fraction_bound_holds']:.3f}, "
-            f"team {s['team']['fraction_bound_holds']:.3f}; paper c1 1.40, rho* 4.1")
+    return (
+        f"descent c1 {r['c1']:.3f} c2 {r['c2']:.3f} C7 {r['C7']:.3f} rho* {star}: bound holds on "
+        f"{r['fraction_bound_holds']:.3f} of the covered tracking steps inside rho* "
+        f"(aligned {r['fraction_aligned']:.3f}; {s['tracking']['share_excluded']:.3f} of tracking steps excluded); "
+        f"all steps {r['fraction_bound_holds_all_steps']:.3f}, "
+        f"approach {s['approach']['fraction_bound_holds']:.3f}, "
+        f"team {s['team']['fraction_bound_holds']:.3f}; paper c1 1.40, rho* 4.1"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -58,9 +58,12 @@ LABELS = {"ellipsoid": "default ellipsoid", "sphere": "unit sphere (check)"}
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The experiment's options (``--trials``, ``--grid``) after the common ones."""
     add_common_arguments(parser)
-    parser.add_argument("--trials", type=positive_int, metavar="N",
-                        help="trials on the ellipsoid (default 40, quick 6); "
-                        "the sphere gets half as many")
+    parser.add_argument(
+        "--trials",
+        type=positive_int,
+        metavar="N",
+        help="trials on the ellipsoid (default 40, quick 6); the sphere gets half as many",
+    )
     parser.add_argument("--grid", type=positive_int, metavar="N", help="scales per trial (default 20, quick 8)")
 
 
@@ -146,14 +149,31 @@ def _figure(blocks: list[dict[str, Any]], path: Path) -> str:
         ax.loglog(size.ravel(), err.ravel(), ".", color="0.65", ms=3, label=f"trials ({b['trials']} configurations)")
         xs = np.geomspace(*fit.x_range, 50)
         lo, hi = fit.slope_ci
-        ax.loglog(xs, fit.predict(xs), "-", color="tab:red", lw=2,
-                  label=f"OLS fit: order {fit.slope:.2f} (95% CI {lo:.2f}-{hi:.2f})")
+        ax.loglog(
+            xs,
+            fit.predict(xs),
+            "-",
+            color="tab:red",
+            lw=2,
+            label=f"OLS fit: order {fit.slope:.2f} (95% CI {lo:.2f}-{hi:.2f})",
+        )
         ref_x = np.geomspace(size.min(), size.max(), 50)
         bound = b["C4_estimate"] * b["kappa"] * ref_x**4
-        ax.loglog(ref_x, bound, "--", color="k", lw=1,
-                  label=rf"$C_4\kappa\alpha(|\xi|+\sigma)^4$, $C_4$ = {b['C4_estimate']:.3g}")
-        ax.axvspan(size.min() * 0.9, b["size_fit_max"], color="tab:green", alpha=0.08,
-                   label=rf"fitted range ($\kappa(|\xi|+\sigma)^2\leq{KAPPA_L2_MAX}$)")
+        ax.loglog(
+            ref_x,
+            bound,
+            "--",
+            color="k",
+            lw=1,
+            label=rf"$C_4\kappa\alpha(|\xi|+\sigma)^4$, $C_4$ = {b['C4_estimate']:.3g}",
+        )
+        ax.axvspan(
+            size.min() * 0.9,
+            b["size_fit_max"],
+            color="tab:green",
+            alpha=0.08,
+            label=rf"fitted range ($\kappa(|\xi|+\sigma)^2\leq{KAPPA_L2_MAX}$)",
+        )
         ax.set_xlabel(r"$|\xi|+\sigma^{\mathrm{tar}}_k$ (length units)")
         ax.set_ylabel(r"$|E(x;x_k)|$ (length units$^2$, $\alpha$ = 1)")
         ax.set_title(f"{LABELS[b['_label']]}: {b['manifold']}, $\\kappa$ = {b['kappa']:.3g}")
@@ -172,8 +192,10 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
         raise ValueError(f"--grid: expected at least 4 grid points, got {grid}")
     scales = np.geomspace(S_MIN, S_MAX, grid)
     rng = np.random.default_rng(args.seed)
-    manifolds = [("ellipsoid", named_scenario(DEFAULT_SCENARIO).build_manifold(), trials),
-                 ("sphere", Sphere(1.0), max(1, trials // 2))]
+    manifolds = [
+        ("ellipsoid", named_scenario(DEFAULT_SCENARIO).build_manifold(), trials),
+        ("sphere", Sphere(1.0), max(1, trials // 2)),
+    ]
     blocks = [_analyse(name, m, scales, *_measure(m, n, scales, rng)) for name, m, n in manifolds]
     figure = _figure(blocks, folder / "objective.png")
     out = {name: {k: v for k, v in b.items() if not k.startswith("_")} for (name, _, _), b in zip(manifolds, blocks)}
@@ -194,8 +216,10 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
 
 def _summary(r: dict[str, Any]) -> str:
     lo, hi = r["order_ci95"]
-    return (f"objective error order {r['order']:.3f} (95% CI {lo:.3f}-{hi:.3f}, n {r['n']}) on the ellipsoid; "
-            f"sphere {r['sphere']['order']:.3f}; theory 4")
+    return (
+        f"objective error order {r['order']:.3f} (95% CI {lo:.3f}-{hi:.3f}, n {r['n']}) on the ellipsoid; "
+        f"sphere {r['sphere']['order']:.3f}; theory 4"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

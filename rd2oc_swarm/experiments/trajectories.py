@@ -73,17 +73,39 @@ def _surface(ax: Any, axes: tuple[float, float, float]) -> None:
     ax.computed_zorder = False
     a, b, c = axes
     u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 61), np.linspace(0, np.pi, 31))
-    ax.plot_surface(a * np.cos(u) * np.sin(w), b * np.sin(u) * np.sin(w), c * np.cos(w), color="#e8edf3",
-                    alpha=0.35, linewidth=0, shade=False, rstride=1, cstride=1, zorder=0)
+    ax.plot_surface(
+        a * np.cos(u) * np.sin(w),
+        b * np.sin(u) * np.sin(w),
+        c * np.cos(w),
+        color="#e8edf3",
+        alpha=0.35,
+        linewidth=0,
+        shade=False,
+        rstride=1,
+        cstride=1,
+        zorder=0,
+    )
     t = np.linspace(0, 2 * np.pi, 121)
     for lat in np.linspace(-60, 60, 5) * np.pi / 180:  # parallels
-        ax.plot(a * np.cos(t) * np.cos(lat), b * np.sin(t) * np.cos(lat), np.full_like(t, c * np.sin(lat)),
-                color="0.75", lw=0.35, zorder=1)
+        ax.plot(
+            a * np.cos(t) * np.cos(lat),
+            b * np.sin(t) * np.cos(lat),
+            np.full_like(t, c * np.sin(lat)),
+            color="0.75",
+            lw=0.35,
+            zorder=1,
+        )
     s = np.linspace(0, np.pi, 61)
     for lon in np.arange(0, 180, 30) * np.pi / 180:  # meridians (full great ellipses)
         for sign in (1, -1):
-            ax.plot(sign * a * np.cos(lon) * np.sin(s), sign * b * np.sin(lon) * np.sin(s), c * np.cos(s),
-                    color="0.75", lw=0.35, zorder=1)
+            ax.plot(
+                sign * a * np.cos(lon) * np.sin(s),
+                sign * b * np.sin(lon) * np.sin(s),
+                c * np.cos(s),
+                color="0.75",
+                lw=0.35,
+                zorder=1,
+            )
 
 
 def _clean_axes(ax: Any, sc: Scenario, zoom: float = 1.25) -> None:
@@ -116,16 +138,40 @@ def _static_figure(sc: Scenario, run: TeamRun, modes: np.ndarray, figures: dict[
         _surface(ax, _axes_of(sc))
         for m in np.unique(modes):
             sel = modes == m
-            ax.scatter(*samples[sel].T, s=4, color=MODE_COLOURS[m % len(MODE_COLOURS)], alpha=0.9, depthshade=False,
-                       zorder=2,
-                       label=f"target samples, mode {m + 1}" if p == 0 else None)
+            ax.scatter(
+                *samples[sel].T,
+                s=4,
+                color=MODE_COLOURS[m % len(MODE_COLOURS)],
+                alpha=0.9,
+                depthshade=False,
+                zorder=2,
+                label=f"target samples, mode {m + 1}" if p == 0 else None,
+            )
         for i in range(pos.shape[1]):
-            ax.plot(*pos[:, i].T, color=colours[i], lw=1.0, zorder=3,
-                    label=f"agent {i + 1}" if p == 0 and i < 10 else None)
-        ax.scatter(*pos[0].T, marker="x", s=30, color="black", linewidths=1.2, depthshade=False, zorder=4,
-                   label="starts" if p == 0 else None)
-        ax.scatter(*pos[-1].T, marker="o", s=22, facecolor=colours, edgecolor="black", linewidths=0.6,
-                   depthshade=False, zorder=5, label="ends" if p == 0 else None)
+            ax.plot(
+                *pos[:, i].T, color=colours[i], lw=1.0, zorder=3, label=f"agent {i + 1}" if p == 0 and i < 10 else None
+            )
+        ax.scatter(
+            *pos[0].T,
+            marker="x",
+            s=30,
+            color="black",
+            linewidths=1.2,
+            depthshade=False,
+            zorder=4,
+            label="starts" if p == 0 else None,
+        )
+        ax.scatter(
+            *pos[-1].T,
+            marker="o",
+            s=22,
+            facecolor=colours,
+            edgecolor="black",
+            linewidths=0.6,
+            depthshade=False,
+            zorder=5,
+            label="ends" if p == 0 else None,
+        )
         ax.view_init(elev=elev, azim=azim)
         _clean_axes(ax, sc)
         ax.set_xlabel("x (length units)", fontsize=8, labelpad=2)
@@ -134,13 +180,16 @@ def _static_figure(sc: Scenario, run: TeamRun, modes: np.ndarray, figures: dict[
         ax.tick_params(labelsize=7, pad=0)
         ax.set_title(f"view from azimuth {azim}°, elevation {elev}°", fontsize=9)
     handles, labels = fig.axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(8, len(labels)), fontsize=7.5, markerscale=2,
-               frameon=False)
+    fig.legend(
+        handles, labels, loc="lower center", ncol=min(8, len(labels)), fontsize=7.5, markerscale=2, frameon=False
+    )
     fig.suptitle(
         f"R-D²OC on {sc.manifold['kind']} {_axes_of(sc)}: {pos.shape[1]} agents, {run.ticks} steps "
         f"(dt = {sc.dt} s), {samples.shape[0]} target samples\n"
         f"coverage {figures['coverage_progress']:.1%}, W2 {figures['w2']:.3f} (agents left at their starts: "
-        f"{figures['w2_static']:.3f}) length units", fontsize=10)
+        f"{figures['w2_static']:.3f}) length units",
+        fontsize=10,
+    )
     fig.subplots_adjust(left=0.0, right=0.97, top=0.85, bottom=0.1, wspace=0.0)
     return save_figure(fig, path)
 
@@ -164,8 +213,9 @@ def _animation(sc: Scenario, run: TeamRun, modes: np.ndarray, frames: int, path:
     dots = ax.scatter(*samples.T, s=5, c=base, depthshade=False, zorder=2)
     lines = [ax.plot([], [], [], color=colours[i], lw=1.0, zorder=3)[0] for i in range(pos.shape[1])]
     ax.scatter(*pos[0].T, marker="x", s=25, color="black", depthshade=False, zorder=4)
-    heads = ax.scatter(*pos[0].T, marker="o", s=22, facecolor=colours, edgecolor="black", linewidths=0.5,
-                       depthshade=False, zorder=5)
+    heads = ax.scatter(
+        *pos[0].T, marker="o", s=22, facecolor=colours, edgecolor="black", linewidths=0.5, depthshade=False, zorder=5
+    )
     ax.view_init(*VIEWS[0])
     _clean_axes(ax, sc, zoom=1.0)
     fig.subplots_adjust(left=0.0, right=0.9, top=0.95, bottom=0.04)
@@ -201,8 +251,9 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
     figures = {
         "coverage_progress": float(run.coverage[-1]),
         "w2": run_w2(run, ground=ground),
-        "w2_static": float(w2_static(run.manifold, run.positions[0], run.target.samples, run.target.weights,
-                                     ground=ground)),
+        "w2_static": float(
+            w2_static(run.manifold, run.positions[0], run.target.samples, run.target.weights, ground=ground)
+        ),
     }
     modes = _modes(sc, run)
     files = [_static_figure(sc, run, modes, figures, folder / "trajectories.png")]
@@ -214,8 +265,14 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
             print(note)
         else:
             files.append(animation)
-    np.savez_compressed(folder / "trajectory.npz", positions=run.positions, samples=run.target.samples,
-                        beta0=run.target.weights, coverage=run.coverage, alphas=run.alphas)
+    np.savez_compressed(
+        folder / "trajectory.npz",
+        positions=run.positions,
+        samples=run.target.samples,
+        beta0=run.target.weights,
+        coverage=run.coverage,
+        alphas=run.alphas,
+    )
     return {
         **figures,
         "ticks": run.ticks,
@@ -229,8 +286,10 @@ def compute(args: argparse.Namespace, folder: Path) -> dict[str, Any]:
 
 
 def _summary(r: dict[str, Any]) -> str:
-    return (f"trajectories: {r['ticks']} steps, coverage {r['coverage_progress']:.4f}, W2 {r['w2']:.4f} "
-            f"(static {r['w2_static']:.4f}); animation: {r['animation'] or r['animation_note']}")
+    return (
+        f"trajectories: {r['ticks']} steps, coverage {r['coverage_progress']:.4f}, W2 {r['w2']:.4f} "
+        f"(static {r['w2_static']:.4f}); animation: {r['animation'] or r['animation_note']}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

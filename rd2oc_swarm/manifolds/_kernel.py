@@ -96,17 +96,24 @@ _lower_bound = _lib.rd2oc_geo_lower_bound
 def _d(a: np.ndarray):
     """Pointer to the first double of ``a`` (C-contiguous float64, non-empty)."""
     try:
-        return _double_at(a)  # fast path: ctypes converts it to a pointer itself
+        return _double_at(a)  # type: ignore[arg-type]  # fast path: ctypes takes the array's buffer
     except TypeError:  # read-only buffer
         return a.ctypes.data_as(_PD)
 
 
 def _i(a: np.ndarray):
-    return _int_at(a)
+    return _int_at(a)  # type: ignore[arg-type]  # the array's buffer
 
 
-def params(axes: tuple[float, float, float], step_angle: float, log_radius: float, tol_rel: float,
-           tol_abs: float, switch_rel: float, max_iter: int) -> GeoParams:
+def params(
+    axes: tuple[float, float, float],
+    step_angle: float,
+    log_radius: float,
+    tol_rel: float,
+    tol_abs: float,
+    switch_rel: float,
+    max_iter: int,
+) -> GeoParams:
     """Build the :class:`GeoParams` of the ellipsoid with semi-axes ``axes``.
 
     ``step_angle`` is the largest ambient turn of a geodesic per integration
@@ -125,6 +132,7 @@ def params(axes: tuple[float, float, float], step_angle: float, log_radius: floa
 
 
 # In every wrapper: ``p`` is a GeoParams; x, v, w, y are C-contiguous float64 (N, 3).
+
 
 def steps(p: GeoParams, length: float) -> int:
     """Integration steps the kernel takes for a geodesic of ``length``."""

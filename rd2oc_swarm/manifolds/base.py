@@ -71,8 +71,8 @@ def _check_broadcast(*named: tuple[str, np.ndarray]) -> None:
     try:
         np.broadcast_shapes(*shapes)
     except ValueError:
-        shapes = ", ".join(f"{n} {np.shape(a)}" for n, a in named)
-        raise ShapeError(f"{', '.join(n for n, _ in named)}: shapes do not broadcast together: {shapes}") from None
+        found = ", ".join(f"{n} {np.shape(a)}" for n, a in named)
+        raise ShapeError(f"{', '.join(n for n, _ in named)}: shapes do not broadcast together: {found}") from None
 
 
 def _broadcast(*arrays: object) -> tuple[np.ndarray, ...]:
@@ -261,7 +261,8 @@ class Manifold(ABC):
         if check:
             x = self.check_point(x, "x")
             u = self.check_tangent(x, u, "u")
-        return np.linalg.norm(np.broadcast_to(np.asarray(u, float), np.broadcast_shapes(np.shape(x), np.shape(u))), axis=-1)
+        ua, xa = np.asarray(u, float), np.asarray(x, float)
+        return np.linalg.norm(np.broadcast_to(ua, np.broadcast_shapes(xa.shape, ua.shape)), axis=-1)
 
     def exp(self, x: object, v: object, check: bool = True) -> np.ndarray:
         """Exponential map: the point ``Exp_x(v)`` reached at t = 1 by the geodesic.
@@ -372,8 +373,8 @@ class Manifold(ABC):
         ndarray, shape=[..., n]
             Tangent vectors at ``Exp_x(v)``.
         """
-        x, v, w = self._point_and_two_vectors(x, v, w, check)
-        return self._transport_along(x, v, w)
+        xa, va, wa = self._point_and_two_vectors(x, v, w, check)
+        return self._transport_along(xa, va, wa)
 
     def exp_transport(self, x: object, v: object, w: object, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """``(Exp_x(v), transport_along(x, v, w))`` from one geodesic solve.
@@ -389,8 +390,8 @@ class Manifold(ABC):
         y : ndarray, shape=[..., n]
         w_y : ndarray, shape=[..., n]
         """
-        x, v, w = self._point_and_two_vectors(x, v, w, check)
-        return self._exp_transport(x, v, w)
+        xa, va, wa = self._point_and_two_vectors(x, v, w, check)
+        return self._exp_transport(xa, va, wa)
 
     def gaussian_curvature(self, x: object, check: bool = True) -> np.ndarray:
         """Gaussian (= sectional, for surfaces) curvature at ``x``.
@@ -445,14 +446,17 @@ class Manifold(ABC):
             v = self.check_tangent(x, v, name)
         return _broadcast(x, v)  # type: ignore[return-value]
 
-    def _point_and_two_vectors(self, x: object, v: object, w: object, check: bool):
+    def _point_and_two_vectors(
+        self, x: object, v: object, w: object, check: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if check:
             x = self.check_point(x, "x")
             v, w = np.asarray(v), np.asarray(w)
             _check_broadcast(("x", x), ("v", v), ("w", w))
             v = self.check_tangent(x, v, "v")
             w = self.check_tangent(x, w, "w")
-        return _broadcast(x, v, w)
+        xa, va, wa = _broadcast(x, v, w)
+        return xa, va, wa
 
     # --------------------------------------------- what a manifold implements
     @abstractmethod

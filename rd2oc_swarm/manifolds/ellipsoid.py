@@ -128,7 +128,7 @@ class Ellipsoid(Manifold):
         self._kmax_gauss = s0**2 / (s1**2 * s2**2)
         self.log_radius = math.pi * s1 * s2 / s0
         self._params = _kernel.params(
-            tuple(axes),
+            (float(axes[0]), float(axes[1]), float(axes[2])),
             step_angle=STEP_ANGLE,
             log_radius=self.log_radius,
             tol_rel=LOG_TOL_REL,
@@ -157,7 +157,7 @@ class Ellipsoid(Manifold):
             q0, q1, q2 = x0 * x0, x1 * x1, x2 * x2
             f = q0 * A0 + q1 * A1 + q2 * A2 - 1.0
             g = q0 * B0 + q1 * B1 + q2 * B2
-            return np.float64(abs(f) / (2.0 * math.sqrt(max(g, 1e-300))))
+            return np.asarray(abs(f) / (2.0 * math.sqrt(max(g, 1e-300))))
         xx = x * x
         return np.abs(xx @ self._A - 1.0) / (2.0 * np.sqrt(np.maximum(xx @ self._A2, 1e-300)))
 
@@ -171,7 +171,9 @@ class Ellipsoid(Manifold):
             w0, w1, w2 = w.tolist()
             A0, A1, A2 = self._A_floats
             B0, B1, B2 = self._A2_floats
-            return np.float64((x0 * w0 * A0 + x1 * w1 * A1 + x2 * w2 * A2) / math.sqrt(x0 * x0 * B0 + x1 * x1 * B1 + x2 * x2 * B2))
+            return np.asarray(
+                (x0 * w0 * A0 + x1 * w1 * A1 + x2 * w2 * A2) / math.sqrt(x0 * x0 * B0 + x1 * x1 * B1 + x2 * x2 * B2)
+            )
         return ((x * w) @ self._A) / np.sqrt((x * x) @ self._A2)
 
     def _to_tangent(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -266,8 +268,9 @@ class Ellipsoid(Manifold):
             v[status != _kernel.LOG_OK] = np.nan
         return v.reshape(x.shape)
 
-    def _log_error(self, x: np.ndarray, y: np.ndarray, v: np.ndarray, status: np.ndarray,
-                   shape: tuple[int, ...]) -> LogUnavailableError:
+    def _log_error(
+        self, x: np.ndarray, y: np.ndarray, v: np.ndarray, status: np.ndarray, shape: tuple[int, ...]
+    ) -> LogUnavailableError:
         failed = np.flatnonzero(status)
         i = int(failed[0])
         idx = tuple(int(j) for j in np.unravel_index(i, shape)) if shape else ()
@@ -276,7 +279,9 @@ class Ellipsoid(Manifold):
             chord=float(np.linalg.norm(y[i] - x[i])),
             length=float(np.linalg.norm(v[i])),
             radius=self.log_radius,
-            bound=float(_kernel.lower_bound(self._params, x[i : i + 1], y[i : i + 1])[0]) if code == _kernel.LOG_FAR else 0.0,
+            bound=float(_kernel.lower_bound(self._params, x[i : i + 1], y[i : i + 1])[0])
+            if code == _kernel.LOG_FAR
+            else 0.0,
         )
         more = f" ({failed.size} of {status.size} pairs failed)" if failed.size > 1 else ""
         return LogUnavailableError(f"y: no exact log on {self!r} at index {idx}: {reason}{more}")

@@ -45,12 +45,16 @@ def check_out_dir(out: str | Path) -> Path:
             raise ConfigError(f"--out: {out} exists and is not a folder")
         if any(out.iterdir()):
             raise ConfigError(f"--out: {out} exists and is not empty; choose a new folder")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"--out: cannot create {out}: {parent} is not a folder")
+            break
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
+        os.rmdir(tempfile.mkdtemp(prefix=f".{out.name}.probe-", dir=out.parent))  # can a folder be made there?
     except OSError as exc:
-        raise ConfigError(f"--out: cannot create {out.parent}: {exc}") from None
-    if not os.access(out.parent, os.W_OK):
-        raise ConfigError(f"--out: {out.parent} is not writable")
+        raise ConfigError(f"--out: cannot create {out}: {exc.strerror or exc}") from None
     return out
 
 

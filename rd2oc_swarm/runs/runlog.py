@@ -334,8 +334,9 @@ def assemble(journal: Journal) -> dict[str, np.ndarray]:
     }
 
 
-def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict[str, Any] | None = None,
-                    ground: GroundCost | None = None) -> dict[str, Any]:
+def journal_metrics(
+    journal: Journal, arrays: dict[str, np.ndarray], extra: dict[str, Any] | None = None, ground: GroundCost | None = None
+) -> dict[str, Any]:
     """The figures of ``metrics.json`` for a swarm run.
 
     The same keys and computations as :func:`rd2oc_swarm.sim.run_metrics`
@@ -393,8 +394,9 @@ def journal_metrics(journal: Journal, arrays: dict[str, np.ndarray], extra: dict
     return metrics
 
 
-def finalize(run_dir: str | Path, extra: dict[str, Any] | None = None, figure: bool = True,
-             ground: GroundCost | None = None) -> dict[str, Any]:
+def finalize(
+    run_dir: str | Path, extra: dict[str, Any] | None = None, figure: bool = True, ground: GroundCost | None = None
+) -> dict[str, Any]:
     """Write ``metrics.json``, ``trajectory.npz`` and ``trajectories.png`` from the journal.
 
     Each file is written under a temporary name and renamed into place, so a

@@ -7,11 +7,14 @@ from any Zenoh session that reaches the swarm's router.
 from __future__ import annotations
 
 import json
-from typing import Any
+import time
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 class AdminError(RuntimeError):
-    """An admin request got no valid answer (no world listening, or an error reply)."""
+    """An admin request got no valid answer (no world listening, an error reply, or an invalid reply)."""
 
 
 def admin_request(session: Any, swarm: str, verb: str, payload: bytes, timeout: float = 3.0) -> bytes:
@@ -23,59 +26,59 @@ def admin_request(session: Any, swarm: str, verb: str, payload: bytes, timeout: 
         No reply within ``timeout`` seconds, or an error reply (its message).
     """
     from ..errors import ProtocolError
+    from ..wire import messages
     from ..wire.keys import admin_key
-    from ..wire.protocol import decode_error
 
     key = admin_key(swarm, verb)
+    start = time.monotonic()
     for reply in session.get(key, payload=payload, timeout=timeout):
         if reply.ok is not None:
             return reply.ok.payload.to_bytes()
         raw = reply.err.payload.to_bytes()
         try:
-            message = decode_error(raw, swarm)
+            message = messages.decode(raw, messages.ErrorReply, swarm, "error").error
         except ProtocolError:
             message = raw[:200].decode(errors="replace")
         raise AdminError(f"{verb}: the world refused: {message}")
-    raise AdminError(f"{verb}: no world of swarm {swarm!r} answered within {timeout:g} s")
+    waited = time.monotonic() - start
+    if waited < 0.9 * timeout:  # zenoh ends a query at once when nothing on the network serves its key
+        raise AdminError(f"{verb}: no world of swarm {swarm!r} is reachable: nothing serves {key} "
+                         f"(no answer after {waited:.2f} s)")  # fmt: skip
+    raise AdminError(f"{verb}: no world of swarm {swarm!r} answered within {waited:.1f} s")
+
+
+def ask(session: Any, swarm: str, verb: str, request: Any, reply_type: type[T], timeout: float = 3.0) -> T:
+    """Send an admin ``request`` (a :mod:`~rd2oc_swarm.wire.messages` struct); the validated reply.
+
+    Raises
+    ------
+    AdminError
+        No answer, an error reply, or an invalid reply.
+    """
+    from ..errors import ProtocolError
+    from ..wire import messages
+
+    raw = admin_request(session, swarm, verb, messages.encode(request), timeout)
+    try:
+        return messages.decode(raw, reply_type, swarm, f"{verb} reply")
+    except ProtocolError as exc:
+        raise AdminError(f"{verb}: invalid reply: {exc}") from None
 
 
 def query_status(session: Any, swarm: str, timeout: float = 3.0) -> dict[str, Any]:
-    """The world's status reply as a dict (validated; extra fields kept).
+    """The world's status reply as plain data (what ``rd2oc-swarm status --json`` prints).
 
     Raises
     ------
     AdminError
         No valid reply.
     """
-    import msgpack
+    import msgspec
 
-    from ..errors import ProtocolError
-    from ..wire.protocol import decode_status_reply, encode_status_request
+    from ..wire import messages
 
-    raw = admin_request(session, swarm, "status", encode_status_request(swarm), timeout)
-    try:
-        reply = decode_status_reply(raw, swarm)
-    except ProtocolError as exc:
-        raise AdminError(f"status: invalid reply: {exc}") from None
-    out = reply.as_dict()
-    extra = msgpack.unpackb(raw, raw=False)
-    for key, value in extra.items():
-        if key not in out and _plain(value):
-            out[key] = value
-    return out
-
-
-def _plain(value: Any, depth: int = 0) -> bool:
-    """JSON-able: None, bool, int, float, str, and lists / string-keyed maps of them."""
-    if depth > 8:
-        return False
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return True
-    if isinstance(value, list):
-        return all(_plain(v, depth + 1) for v in value)
-    if isinstance(value, dict):
-        return all(isinstance(k, str) and _plain(v, depth + 1) for k, v in value.items())
-    return False
+    reply = ask(session, swarm, "status", messages.StatusRequest(swarm=swarm), messages.StatusReply, timeout)
+    return msgspec.to_builtins(reply)
 
 
 def status_text(status: dict[str, Any]) -> str:

@@ -62,7 +62,9 @@ def parse_pieces(text: str) -> frozenset[str]:
         raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(PIECES)}, got {text!r}")
     for name in names:
         if name not in PIECES:
-            raise argparse.ArgumentTypeError(f"unknown piece {name!r} in {text!r}: expected some of {', '.join(PIECES)}")
+            raise argparse.ArgumentTypeError(
+                f"unknown piece {name!r} in {text!r}: expected some of {', '.join(PIECES)}"
+            )
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"a piece is named twice in {text!r}")
     return frozenset(names)
@@ -224,7 +226,9 @@ class LaunchOptions:
 
         unknown = sorted(set(self.pieces) - set(PIECES))
         if not self.pieces or unknown:
-            raise ConfigError(f"--pieces: expected some of {', '.join(PIECES)}, got {', '.join(sorted(self.pieces)) or 'none'}")
+            raise ConfigError(
+                f"--pieces: expected some of {', '.join(PIECES)}, got {', '.join(sorted(self.pieces)) or 'none'}"
+            )
         named = ",".join(p for p in PIECES if p in self.pieces)
         if "router" in self.pieces:
             if self.connect:

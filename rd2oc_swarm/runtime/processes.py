@@ -24,11 +24,11 @@ from typing import Any, Protocol
 STOP_TIMEOUTS = (5.0, 3.0, 2.0)
 #: The environment variable that names a child's parent, for :func:`die_with_parent` (set by :func:`child_env`).
 LIFELINE_ENV = "RD2OC_LIFELINE"
+#: The signal a child armed with :func:`die_with_parent` gets when its parent dies. Not SIGTERM: a
+#: parent asking its child to stop sends SIGINT or SIGTERM, and the child must tell the two apart.
+LIFELINE_SIGNAL = signal.SIGHUP
 #: ``prctl`` option: the signal this process gets when its parent dies (linux/prctl.h).
 _PR_SET_PDEATHSIG = 1
-#: Nice value added to agents started on the world's host (by ``launch`` with the world, or by the
-#: world on ``add``): on a host shared by many agents the world, the one clock, gets the CPU first.
-AGENT_NICE = 5
 
 
 def quiet_gc() -> None:
@@ -81,16 +81,21 @@ def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
 
 
 def die_with_parent() -> bool:
-    """End this process (SIGTERM) when its parent dies, if the parent asked for it.
+    """Have the kernel send :data:`LIFELINE_SIGNAL` to this process when its parent dies, if the parent asked.
 
     The parent asks by naming itself in :data:`LIFELINE_ENV` (every child
-    started with :func:`child_env` does). The kernel then sends SIGTERM to
-    this process when the parent dies, however it dies (SIGKILL included):
-    ``prctl(PR_SET_PDEATHSIG)``, which a fork clears, so a forked child
-    calls this again with the variable naming its own parent. If the parent
-    died before the signal was armed, this process sends itself SIGTERM at
-    once. A variable naming another live process (this one was started
-    through some other program) arms nothing.
+    started with :func:`child_env` does). The signal then comes however the
+    parent dies, SIGKILL included: ``prctl(PR_SET_PDEATHSIG)``, which a
+    fork clears, so a forked child calls this again with the variable
+    naming its own parent. Its default action ends the process; a process
+    that handles it ends at once, without waiting for anyone. If the parent
+    died before the signal was armed, this process sends it to itself. A
+    variable naming another live process (this one was started through
+    some other program) arms nothing.
+
+    The kernel sends it when the *thread* that started this process exits:
+    start children from a thread that lives as long as the parent (every
+    process here starts them from its main thread).
 
     Returns
     -------
@@ -103,18 +108,18 @@ def die_with_parent() -> bool:
     parent = int(value)
     if os.getppid() != parent:
         if not _pid_exists(parent):
-            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), LIFELINE_SIGNAL)
         return False
     import ctypes
 
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+        if libc.prctl(_PR_SET_PDEATHSIG, int(LIFELINE_SIGNAL), 0, 0, 0) != 0:
             return False
     except (OSError, AttributeError):
         return False
     if os.getppid() != parent:  # it died between the check and prctl
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), LIFELINE_SIGNAL)
     return True
 
 
@@ -147,7 +152,9 @@ class ChildProcess(Protocol):
     def send_signal(self, sig: int) -> None: ...
 
 
-def spawn(cmd: Sequence[str], log_path: str | os.PathLike | None, env: dict[str, str] | None = None) -> subprocess.Popen:
+def spawn(
+    cmd: Sequence[str], log_path: str | os.PathLike | None, env: dict[str, str] | None = None
+) -> subprocess.Popen:
     """Start ``cmd`` in its own process group, output appended to ``log_path``.
 
     Parameters
@@ -166,7 +173,7 @@ def spawn(cmd: Sequence[str], log_path: str | os.PathLike | None, env: dict[str,
     out: Any = None
     if log_path is not None:
         Path(log_path).parent.mkdir(parents=True, exist_ok=True)
-        out = open(log_path, "ab")  # noqa: SIM115 -- the child holds it; closed below
+        out = open(log_path, "ab")
     try:
         return subprocess.Popen(
             list(cmd),
@@ -196,8 +203,9 @@ def signal_group(proc: ChildProcess, sig: int) -> bool:
     return True
 
 
-def stop_processes(procs: Iterable[ChildProcess], timeouts: Sequence[float] = STOP_TIMEOUTS,
-                   first: int = signal.SIGINT) -> dict[int, int | None]:
+def stop_processes(
+    procs: Iterable[ChildProcess], timeouts: Sequence[float] = STOP_TIMEOUTS, first: int = signal.SIGINT
+) -> dict[int, int | None]:
     """End every process of ``procs``: ``first`` (SIGINT), then SIGTERM, then SIGKILL.
 
     All of them get each signal at once; the next signal goes only to those
@@ -277,8 +285,14 @@ def stop_foreign(pids: dict[int, Sequence[str]], timeouts: Sequence[float] = STO
     return [p for p, w in left.items() if pid_runs(p, *w)]
 
 
-def agent_command(swarm: str, agent_id: int, connect: Sequence[str], config_file: str | None = None,
-                  zenoh_set: Sequence[tuple[str, str]] = (), extra: Sequence[str] = ()) -> list[str]:
+def agent_command(
+    swarm: str,
+    agent_id: int,
+    connect: Sequence[str],
+    config_file: str | None = None,
+    zenoh_set: Sequence[tuple[str, str]] = (),
+    extra: Sequence[str] = (),
+) -> list[str]:
     """``python -m agent --swarm S --id I --connect EP ...``."""
     cmd = python_module("agent", "--swarm", swarm, "--id", str(agent_id))
     for ep in connect:

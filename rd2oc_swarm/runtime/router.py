@@ -34,7 +34,7 @@ from ..wire.bus import (
     endpoints,
     open_session,
 )
-from .processes import die_with_parent
+from .processes import LIFELINE_SIGNAL, die_with_parent
 
 #: Start of the line printed once the router listens.
 READY_PREFIX = "router ready on "
@@ -53,7 +53,7 @@ def _listening_on(session: zenoh.Session, configured: list[str]) -> list[str]:
                 locators = json.loads(reply.ok.payload.to_bytes()).get("locators")
                 if isinstance(locators, list) and locators:
                     return [str(x) for x in locators]
-    except Exception:  # noqa: BLE001 -- best effort; the configured endpoints are a fine answer
+    except Exception:
         pass
     return configured
 
@@ -93,7 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_signal(signum: int, frame: object) -> None:
         stop.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, LIFELINE_SIGNAL)}
     try:
         return run(args, stop=stop)
     finally:

@@ -56,8 +56,9 @@ class AgentStarter:
         The process could not be started.
     """
 
-    def __init__(self, log_path: str | os.PathLike, env: dict[str, str] | None = None,
-                 cmd: Sequence[str] | None = None) -> None:
+    def __init__(
+        self, log_path: str | os.PathLike, env: dict[str, str] | None = None, cmd: Sequence[str] | None = None
+    ) -> None:
         self.log_path = Path(log_path)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:

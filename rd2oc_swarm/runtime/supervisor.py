@@ -57,8 +57,9 @@ class Supervisor:
         Where the launcher's own lines go (default: stdout, stderr).
     """
 
-    def __init__(self, opts: LaunchOptions, out: Callable[[str], None] = print,
-                 err: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self, opts: LaunchOptions, out: Callable[[str], None] = print, err: Callable[[str], None] | None = None
+    ) -> None:
         self.opts = opts
         self.out = out
         self.err = err or (lambda s: print(s, file=sys.stderr, flush=True))
@@ -164,8 +165,9 @@ class Supervisor:
             return self._supervise()
         from ..wire import bus
 
-        conf = bus.zenoh_config("client", connect=opts.client_connect, config_file=opts.zenoh_config,
-                                overrides=opts.zenoh_set)
+        conf = bus.zenoh_config(
+            "client", connect=opts.client_connect, config_file=opts.zenoh_config, overrides=opts.zenoh_set
+        )
         try:
             self.session = bus.open_with_retry(conf, wait_s=5.0 if self.router is not None else opts.ready_timeout)
         except bus.BusError as exc:
@@ -202,10 +204,11 @@ class Supervisor:
             key_args = []
             if keyring is not None:
                 key_args = ["--key-file", str(keyring.write_agent_file(opts.run_dir / "keys" / f"agent-{i}.key", i))]
-            cmd = agent_command(opts.swarm, i, opts.client_connect, opts.zenoh_config, opts.zenoh_set,
-                                [*opts.agent_args, *key_args])
+            cmd = agent_command(
+                opts.swarm, i, opts.client_connect, opts.zenoh_config, opts.zenoh_set, [*opts.agent_args, *key_args]
+            )
             try:
-                self.agents[i] = self.starter.start(cmd[len(python_module("agent")):], self.logs / f"agent-{i}.log")
+                self.agents[i] = self.starter.start(cmd[len(python_module("agent")) :], self.logs / f"agent-{i}.log")
             except StarterError as exc:
                 self._write_pids()
                 self.err(f"launch: the agent starter could not start agent {i}: {exc} "
@@ -348,7 +351,9 @@ class Supervisor:
                          + f" (logs in {self.logs})")  # fmt: skip
                 return EXIT_FAILED if failed else EXIT_OK
             if self.router is not None and self.router.poll() is not None:
-                self.err(f"launch: the router exited with code {self.router.returncode} (see {self.logs / 'router.log'})")
+                self.err(
+                    f"launch: the router exited with code {self.router.returncode} (see {self.logs / 'router.log'})"
+                )
                 return EXIT_FAILED
             if world is not None and time.monotonic() >= next_status:
                 next_status = time.monotonic() + 1.0
@@ -378,8 +383,10 @@ class Supervisor:
     def _starter_died(self, when: str) -> str:
         assert self.starter is not None
         rc = self.starter.poll()
-        return (f"launch: the agent starter (pid {self.starter.pid}) died {when}: "
-                f"{exit_text(rc if rc is not None else 0)}; ending the run (see {self.starter.log_path})")
+        return (
+            f"launch: the agent starter (pid {self.starter.pid}) died {when}: "
+            f"{exit_text(rc if rc is not None else 0)}; ending the run (see {self.starter.log_path})"
+        )
 
     # ------------------------------------------------------------------ the end
     def _shutdown(self, graceful: bool) -> None:
@@ -436,4 +443,3 @@ def _summary(run_dir: Path) -> str:
         )
     except (OSError, ValueError, KeyError, TypeError) as exc:
         return f"run finished; written to {run_dir} (metrics unreadable: {exc})"
-

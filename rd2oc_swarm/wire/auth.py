@@ -9,7 +9,7 @@ so the world can derive every agent's key while an agent holds only its own.
 Messages between the world and agent ``i`` carry a MAC made with ``K_i``
 (:func:`mac`); docs/protocol.md ("Signed messages") gives the exact bytes,
 docs/security.md the threat model. The envelope that carries the MAC is
-:func:`rd2oc_swarm.wire.protocol.encode_signed`.
+:func:`rd2oc_swarm.wire.messages.encode_signed`.
 
 Key files are one line of text, readable by their owner only (mode 0600; a
 file that others may read or write is refused)::
@@ -183,8 +183,10 @@ def read_key_file(path: str | os.PathLike) -> KeyFile:
     if not stat.S_ISREG(st.st_mode):
         raise KeyFileError(f"{where}: not a regular file")
     if st.st_mode & 0o077:
-        raise KeyFileError(f"{where}: permissions {stat.S_IMODE(st.st_mode):04o} let others read or write it; "
-                           f"chmod 600 {os.fspath(path)}")
+        raise KeyFileError(
+            f"{where}: permissions {stat.S_IMODE(st.st_mode):04o} let others read or write it; "
+            f"chmod 600 {os.fspath(path)}"
+        )
     if st.st_size > MAX_KEY_FILE:
         raise KeyFileError(f"{where}: {st.st_size} bytes, not a key file (one short line)")
     try:
@@ -205,8 +207,10 @@ def read_key_file(path: str | os.PathLike) -> KeyFile:
         except ValueError as exc:
             raise KeyFileError(f"{where}: {exc}") from None
         return KeyFile("agent", _hex_key(words[3], where), swarm, agent_id, os.fspath(path))
-    raise KeyFileError(f"{where}: not an rd2oc key file (expected one line '{MASTER_TAG} <64 hex digits>' "
-                       f"or '{AGENT_TAG} <swarm> <id> <64 hex digits>')")
+    raise KeyFileError(
+        f"{where}: not an rd2oc key file (expected one line '{MASTER_TAG} <64 hex digits>' "
+        f"or '{AGENT_TAG} <swarm> <id> <64 hex digits>')"
+    )
 
 
 def read_master(path: str | os.PathLike) -> bytes:
@@ -219,13 +223,16 @@ def read_master(path: str | os.PathLike) -> bytes:
     """
     kf = read_key_file(path)
     if kf.kind != "master":
-        raise KeyFileError(f"key file {os.fspath(path)}: holds agent {kf.agent_id}'s key of swarm {kf.swarm!r}, "
-                           "not a master key (rd2oc-swarm keys new FILE makes one)")
+        raise KeyFileError(
+            f"key file {os.fspath(path)}: holds agent {kf.agent_id}'s key of swarm {kf.swarm!r}, "
+            "not a master key (rd2oc-swarm keys new FILE makes one)"
+        )
     return kf.key
 
 
-def read_agent_key(path: str | os.PathLike, swarm: str, agent_id: int,
-                   warn: Callable[[str], None] | None = None) -> bytes:
+def read_agent_key(
+    path: str | os.PathLike, swarm: str, agent_id: int, warn: Callable[[str], None] | None = None
+) -> bytes:
     """Agent ``agent_id``'s key of ``swarm``, from its own key file or (with a warning) the master.
 
     Parameters
@@ -242,12 +249,16 @@ def read_agent_key(path: str | os.PathLike, swarm: str, agent_id: int,
     kf = read_key_file(path)
     if kf.kind == "master":
         if warn is not None:
-            warn(f"key file {kf.path} holds the swarm's master key: this agent could forge every agent's messages; "
-                 "give it its own key (rd2oc-swarm keys agent --master FILE --swarm S --id I)")
+            warn(
+                f"key file {kf.path} holds the swarm's master key: this agent could forge every agent's messages; "
+                "give it its own key (rd2oc-swarm keys agent --master FILE --swarm S --id I)"
+            )
         return agent_key(kf.key, swarm, agent_id)
     if kf.swarm != swarm or kf.agent_id != agent_id:
-        raise KeyFileError(f"key file {kf.path}: holds agent {kf.agent_id}'s key of swarm {kf.swarm!r}, "
-                           f"but this is agent {agent_id} of swarm {swarm!r}")
+        raise KeyFileError(
+            f"key file {kf.path}: holds agent {kf.agent_id}'s key of swarm {kf.swarm!r}, "
+            f"but this is agent {agent_id} of swarm {swarm!r}"
+        )
     return kf.key
 
 

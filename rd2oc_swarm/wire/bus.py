@@ -212,8 +212,11 @@ def _secure_hint(conf: zenoh.Config) -> str:
     usrpwd = _setting(conf, "transport/auth/usrpwd/user") is not None
     if not (tls or usrpwd):
         return ""
-    checks = (["the CA certificate (transport/link/tls/root_ca_certificate) and the router's name in the endpoint"]
-              if tls else []) + (["the user and password"] if usrpwd else [])
+    checks = (
+        ["the CA certificate (transport/link/tls/root_ca_certificate) and the router's name in the endpoint"]
+        if tls
+        else []
+    ) + (["the user and password"] if usrpwd else [])
     return f" (if the router is up, it refused to authenticate this session: check {' and '.join(checks)})"
 
 
@@ -246,7 +249,9 @@ def add_zenoh_arguments(
         "--connect", action="append", default=None, metavar="EP",
         help=f"endpoint to connect to, repeatable (default: {_describe(default_connect, 'client')}, or the config file's)",
     )  # fmt: skip
-    group.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 configuration file (any zenoh setting)")
+    group.add_argument(
+        "--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 configuration file (any zenoh setting)"
+    )
     group.add_argument(
         "--zenoh-set", action="append", default=None, type=parse_override, metavar="KEY=JSON5",
         help="set one zenoh option, applied last, repeatable (e.g. transport/link/tx/lease=2000)",
@@ -296,13 +301,16 @@ def open_with_retry(conf: zenoh.Config, wait_s: float = 0.0, interval_s: float =
         If it still fails after ``wait_s`` (the message gives zenoh's reason).
     """
     zenoh.try_init_log_from_env()
-    deadline = time.monotonic() + max(0.0, wait_s)
+    start = time.monotonic()
+    deadline = start + max(0.0, wait_s)
     while True:
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
-                raise BusError(f"cannot open a zenoh session: {_short(exc)}{_secure_hint(conf)}") from None
+                tried = time.monotonic() - start
+                raise BusError(f"cannot open a zenoh session (tried for {tried:.1f} s): {_short(exc)}"
+                               f"{_secure_hint(conf)}") from None  # fmt: skip
         time.sleep(interval_s)
 
 

@@ -153,7 +153,9 @@ def parse_agent_id(key: object, swarm: str) -> int:
     elif len(rest) == 3 and rest[0] == "agent" and rest[2] in ("state", "control"):
         raw = rest[1]
     else:
-        raise ProtocolError(f"key: {text!r:.120} is not an agent key (alive/<id>, agent/<id>/state or agent/<id>/control)")
+        raise ProtocolError(
+            f"key: {text!r:.120} is not an agent key (alive/<id>, agent/<id>/state or agent/<id>/control)"
+        )
     if _ID_RE.fullmatch(raw) is None or int(raw) > MAX_AGENT_ID:
         raise ProtocolError(f"key: {text!r:.120}: agent id {raw!r:.40} is not an integer in [0, {MAX_AGENT_ID}]")
     return int(raw)

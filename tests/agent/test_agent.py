@@ -2,27 +2,25 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
-import time
-from pathlib import Path
+from types import SimpleNamespace
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import agent.agent as agent_module
-from agent.agent import AgentCore
-from benchmarks.watch import free_tcp_endpoint
+from agent.agent import AgentCore, AgentProcess
+from rd2oc_swarm.coverage.delta import AGENT, COMPLETE, SINCE, Versions
+from rd2oc_swarm.coverage.ledger import Ledger
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.runtime.processes import child_env, stop_processes
-from rd2oc_swarm.wire import protocol
-from world.core import WorldCore
+from rd2oc_swarm.wire import messages
+from world.core import Inbox, WorldCore
 
-from ..world.helpers import SWARM, setup_for, small, state_payload
+from ..world.helpers import SWARM, decode_reply, setup_for, small, state_payload
 
 
 @pytest.fixture(scope="module")
@@ -36,106 +34,190 @@ def _agent(world, i=0):
 
 def _untouched(agent, world):
     np.testing.assert_array_equal(agent.controller.belief, world.beta0)
-    assert agent.controller.steps == 0
+    assert agent.controller.steps == 0 and agent.last_tick == -1
+
+
+def _at(world, tick, i=0):
+    """A copy of ``world`` at ``tick`` (agent ``i`` placed)."""
+    w = WorldCore(world.scenario)
+    w.place(i)
+    w.tick = tick
+    return w
 
 
 @settings(max_examples=200, deadline=None)
 @given(payload=st.binary(max_size=300))
 def test_random_bytes_are_dropped_and_counted(world, payload):
     agent = _agent(world)
-    assert agent.handle([payload]) == (None, False)
-    assert agent.rejected == 1
+    assert agent.handle(payload) == (None, False)
+    assert agent.rejected == 1 and agent.last_error
     _untouched(agent, world)
 
 
-def _state(world, **changes):
-    b = world.bodies[0]
-    fields = dict(swarm=SWARM, id=0, tick=0, t=0.0, x=b.x, v=b.v, inbox=(), final=False)
-    fields.update(changes)
-    obj = msgpack.unpackb(protocol.encode_state(protocol.StateMsg(**{k: fields[k] for k in
-                          ("swarm", "id", "tick", "t", "x", "v", "inbox", "final")})), raw=False)
+def _f8(values):
+    return np.asarray(values, dtype="<f8").tobytes()
+
+
+def _state(world):
+    """A valid state for agent 0 at the north pole, as a plain map to break."""
+    obj = msgpack.unpackb(state_payload(world, 0), raw=False)
+    obj["x"], obj["v"] = _f8([0.0, 0.0, 1.0]), _f8([0.1, 0.0, 0.0])
     return obj
+
+
+def _other_ledger(world):
+    led = Ledger(1, world.beta0)
+    led.record(np.array([4, 9]), np.array([0.01, 0.01]))
+    return led
 
 
 @pytest.mark.parametrize(
     "mutate",
     [
         lambda o: o.update(swarm="other"),
-        lambda o: o.update(schema=protocol.SCHEMA_VERSION + 1),
+        lambda o: o.update(schema=messages.SCHEMA_VERSION + 1),
+        lambda o: o.update(schema=2, x=[0.0, 0.0, 1.0], v=[0.1, 0.0, 0.0], inbox={}),  # schema 2's state
         lambda o: o.update(id=1),
-        lambda o: o.update(x=[float("nan"), 0.0, 1.0]),
-        lambda o: o.update(x=[0.0, 0.0, 2.0]),  # off the sphere
-        lambda o: o.update(v=[0.0, 0.0, 1.0]),  # normal, not tangent, at the pole region
-        lambda o: o.update(x=[1e308, 1e308, 1e308]),
+        lambda o: o.update(x=_f8([float("nan"), 0.0, 1.0])),
+        lambda o: o.update(x=_f8([0.0, 0.0, 2.0])),  # off the sphere
+        lambda o: o.update(x=_f8([0.0, 1.0])),  # n = 2
+        lambda o: o.update(x=o["x"][:-1]),  # not whole float64
+        lambda o: o.update(x=[0.0, 0.0, 1.0]),  # a list, not bytes
+        lambda o: o.update(v=_f8([0.0, 0.0, 1.0])),  # normal, not tangent, at the pole
+        lambda o: o.update(x=_f8([1e308, 1e308, 1e308])),
         lambda o: o.update(tick=-1),
         lambda o: o.update(tick=2**63),
-        lambda o: o.update(inbox={**o["inbox"], "held": "nope"}),
+        lambda o: o.update(t=float("inf")),
+        lambda o: o.update(inbox={**o["inbox"], "parts": "nope"}),
         lambda o: o.update(inbox=[{"from": 1, "delta": {"n": 5, "agents": []}}]),  # schema 1's inbox
+        lambda o: o.update(
+            inbox={"parts": np.array([1, 1, 0, 1, 1], "<i8").tobytes(), "idx": b"", "val": b"", "stamp": b""}
+        ),  # a part of one entry, and none
+        lambda o: o.update(
+            inbox={
+                "parts": np.array([1, 1, 0, 1, 1], "<i8").tobytes(),
+                "idx": np.array([60], "<i8").tobytes(),
+                "val": _f8([0.1]),
+                "stamp": np.array([1], "<i8").tobytes(),
+            }
+        ),  # sample 60 of 60
+        lambda o: o.update(heard=np.array([3, 1], "<i8").tobytes()),  # not increasing
+        lambda o: o.update(
+            heard=np.array([1], "<i8").tobytes(), since={"ids": np.array([1], "<i8").tobytes(), "versions": b""}
+        ),
         lambda o: o.pop("x"),
     ],
 )
 def test_invalid_states_are_dropped_and_counted(world, mutate):
     obj = _state(world)
-    obj["x"], obj["v"] = [0.0, 0.0, 1.0], [0.1, 0.0, 0.0]
+    assert _agent(world).handle(msgpack.packb(obj, use_bin_type=True))[0] is not None  # the unbroken one is fine
     mutate(obj)
     agent = _agent(world)
-    assert agent.handle([msgpack.packb(obj, use_bin_type=True)]) == (None, False)
+    assert agent.handle(msgpack.packb(obj, use_bin_type=True)) == (None, False)
     assert agent.rejected == 1
     _untouched(agent, world)
 
 
 def test_time_must_move_forward(world):
     agent = _agent(world)
-    first, _ = agent.handle([state_payload(world, 0, [], False)])
-    assert first is not None and first.tick == 0 and first.pid == 4242
-    again, _ = agent.handle([state_payload(world, 0, [], False)])
-    assert again is None and agent.stale == 1
+    first, final = agent.handle(state_payload(world, 0))
+    c = decode_reply(world, 0, first)
+    assert c.tick == 0 and c.pid == 4242 and not c.done and not final and c.rejected == 0
+    again, _ = agent.handle(state_payload(world, 0))
+    assert again is None and agent.stale == 1 and agent.rejected == 0
+    later, _ = agent.handle(state_payload(_at(world, 3), 0))  # ticks may be skipped (a missed state)
+    assert decode_reply(world, 0, later).tick == 3
+    older, _ = agent.handle(state_payload(_at(world, 2), 0))
+    assert older is None and agent.stale == 2 and agent.last_tick == 3
 
 
-def test_queued_states_are_merged_and_only_the_newest_is_planned(world):
+def test_each_state_is_answered_in_the_simulators_order(world):
+    """Tick 0 plans without consuming; every later state consumes at x_k, then plans; one control per state."""
     agent = _agent(world)
-    w = WorldCore(world.scenario)
-    w.place(0)
-    payloads = []
+    ticks, steps, mass = [], [], []
     for k in range(3):
-        w.tick = k
-        payloads.append(state_payload(w, 0, [], False))
-    control, final = agent.handle(payloads)
-    assert control.tick == 2 and not final
-    assert agent.controller.steps == 1
+        control, final = agent.handle(state_payload(_at(world, k), 0))
+        c = decode_reply(world, 0, control)
+        ticks.append(c.tick)
+        steps.append(agent.controller.steps)
+        mass.append(float(agent.controller.belief.sum()))
+        assert not final
+        np.testing.assert_allclose(c.known, world.beta0.sum() - mass[-1], rtol=0, atol=1e-15)
+        assert c.held.as_dict() == agent.controller.ledger.versions()
+    assert ticks == [0, 1, 2] and steps == [1, 2, 3]
+    assert mass[0] == pytest.approx(world.beta0.sum()) and mass[0] > mass[1] > mass[2]  # nothing at tick 0
 
 
-def test_states_beyond_the_queue_bound_are_dropped_and_counted(monkeypatch):
-    monkeypatch.setattr(agent_module, "STATE_QUEUE", 2)
-    proc = agent_module.AgentProcess(SWARM, 0, conf=None, setup_timeout=1.0, world_timeout=1.0)
-    for k in range(4):
-        proc._put(("state", bytes([k])))
-    assert proc.events.qsize() == 2 and proc.dropped == 2
-    assert [proc.events.get_nowait() for _ in range(2)] == [("state", b"\x00"), ("state", b"\x01")]
+def test_the_inbox_is_merged_and_the_delta_built_against_the_states_since(world):
+    agent = _agent(world)
+    agent.handle(state_payload(_at(world, 0), 0))
+    control, _ = agent.handle(state_payload(_at(world, 1), 0))  # consumed at x_1: version 1 of its own row
+    own = decode_reply(world, 0, control)
+    assert own.delta.parts[:, AGENT].tolist() == [0] and own.delta.n_entries > 0
+    np.testing.assert_array_equal(own.delta.entries_of(0)[1], agent.controller.ledger.consumed(0)[own.delta.indices])
+
+    other = _other_ledger(world)
+    sent = other.delta_for(None)
+    since = Versions.of({0: 1, 1: 1})  # what the senders hold: agent 0's version 1 included
+    inbox = Inbox([1], messages.wire_delta(sent), since)
+    control, _ = agent.handle(state_payload(_at(world, 2), 0, inbox))
+    c = decode_reply(world, 0, control)
+    np.testing.assert_array_equal(agent.controller.ledger.consumed(1), other.consumed(1))  # merged
+    expect = world.beta0 - agent.controller.ledger.consumed(0) - other.consumed(1)
+    np.testing.assert_allclose(agent.controller.belief, np.maximum(expect, 0.0), rtol=0, atol=1e-15)
+    # its own row from the version the senders hold, so only tick 2's consumption; 1's row not echoed back
+    assert c.delta.parts[:, AGENT].tolist() == [0]
+    assert c.delta.parts[0, SINCE] == 1 and c.delta.parts[0, COMPLETE] == 2
+    assert c.held.as_dict() == {0: 2, 1: 1}
 
 
 def test_the_final_state_consumes_and_ends(world):
     agent = _agent(world)
-    agent.handle([state_payload(world, 0, [], False)])
-    w = WorldCore(world.scenario)
-    w.place(0)
-    w.tick = 1
-    control, final = agent.handle([state_payload(w, 0, [], True)])
-    assert final and control.done and control.tick == 1
-    np.testing.assert_array_equal(control.u, 0.0)
+    agent.handle(state_payload(world, 0))
+    control, final = agent.handle(state_payload(_at(world, 1), 0, final=True))
+    c = decode_reply(world, 0, control)
+    assert final and c.done and c.tick == 1
+    np.testing.assert_array_equal(c.u, 0.0)
     assert agent.controller.belief.sum() < world.beta0.sum()  # it consumed at the final position
+    assert c.delta.n_entries > 0  # and tells it
+
+
+class _Pub:
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def put(self, payload):
+        self.sent.append(payload)
+
+
+def _sample(payload: bytes) -> SimpleNamespace:
+    return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload))
+
+
+def test_the_state_callback_answers_at_once_and_stops_after_the_final_state(world):
+    """Each state is handled in the zenoh callback that receives it: its control goes out from there."""
+    proc = AgentProcess(SWARM, 0, conf=None, setup_timeout=1.0, world_timeout=1.0)
+    proc._on_state(_sample(state_payload(world, 0)))  # before the setup: dropped
+    proc._core, proc._pub = _agent(world), _Pub()
+    proc._on_state(_sample(state_payload(world, 0)))
+    assert [decode_reply(world, 0, p).tick for p in proc._pub.sent] == [0] and not proc.wake.is_set()
+    proc._on_state(_sample(b"garbage"))
+    assert len(proc._pub.sent) == 1 and proc._core.rejected == 1 and proc._logged_rejects == 1
+    proc._on_state(_sample(state_payload(_at(world, 1), 0, final=True)))
+    assert decode_reply(world, 0, proc._pub.sent[-1]).done and proc._final_tick == 1 and proc.wake.is_set()
+    proc._on_state(_sample(state_payload(_at(world, 2), 0)))  # after the final one: ignored
+    assert len(proc._pub.sent) == 2 and proc._core.last_tick == 1
 
 
 def test_an_unusable_setup_is_a_config_error(world):
     setup = setup_for(world, 0)
-    bad = protocol.SetupMsg(swarm=SWARM, id=0, scenario={"manifold": {"kind": "torus"}}, samples=setup.samples,
-                            beta0=setup.beta0, alpha=setup.alpha, capacity=setup.capacity)
+    bad = msgspec.structs.replace(setup, scenario={"manifold": {"kind": "torus"}})
     with pytest.raises(ConfigError, match="manifold.kind"):
         AgentCore(SWARM, 0, bad)
-    zero = protocol.SetupMsg(swarm=SWARM, id=0, scenario=setup.scenario, samples=setup.samples, beta0=setup.beta0,
-                             alpha=setup.alpha, capacity=0)
     with pytest.raises(ConfigError, match="capacity"):
-        AgentCore(SWARM, 0, zero)
+        AgentCore(SWARM, 0, msgspec.structs.replace(setup, capacity=0))
+    with pytest.raises(ConfigError, match="samples"):
+        AgentCore(SWARM, 0, msgspec.structs.replace(setup, samples=(2 * np.frombuffer(setup.samples)).tobytes()))
 
 
 def test_the_agent_imports_neither_scipy_nor_matplotlib_nor_pot():
@@ -145,58 +227,3 @@ def test_the_agent_imports_neither_scipy_nor_matplotlib_nor_pot():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
-
-
-@pytest.mark.parametrize("value", ["-1", "20", "x"])
-def test_bad_niceness_is_a_usage_error(value):
-    r = subprocess.run([sys.executable, "-m", "agent", "--id", "0", "--nice", value], capture_output=True, text=True,
-                       timeout=60, env=child_env())
-    assert r.returncode == 2
-    assert "--nice: expected an integer in [0, 19]" in r.stderr
-
-
-@pytest.mark.timeout(60)
-def test_niceness_is_applied_to_the_agent_process(tmp_path):
-    """An agent started with --nice 3 runs 3 above its parent's nice value (no world: it gives up after its timeout)."""
-    endpoint = free_tcp_endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "agent", "--id", "0", "--nice", "3", "--setup-timeout", "20",
-                             "--connect", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, env=child_env(), start_new_session=True)
-    try:
-        want = os.getpriority(os.PRIO_PROCESS, 0) + 3
-        deadline = time.monotonic() + 30
-        seen = None
-        while time.monotonic() < deadline and proc.poll() is None:
-            seen = os.getpriority(os.PRIO_PROCESS, proc.pid)
-            if seen == want:
-                break
-            time.sleep(0.05)
-        assert seen == want
-        # alone in its session: where the kernel schedules by session (autogroup), the session gets it too
-        autogroup = Path(f"/proc/{proc.pid}/autogroup")
-        if autogroup.exists():
-            assert autogroup.read_text().split()[-1] == "3"
-    finally:
-        stop_processes([proc])
-
-
-@pytest.mark.timeout(60)
-def test_an_agent_in_its_shells_session_leaves_the_sessions_nice_value_alone():
-    """Started without a session of its own (as from a shell), --nice renices only the agent."""
-    autogroup = Path("/proc/self/autogroup")
-    if not autogroup.exists():
-        pytest.skip("no autogroup in this kernel")
-    before = autogroup.read_text()
-    endpoint = free_tcp_endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "agent", "--id", "0", "--nice", "4", "--setup-timeout", "2",
-                             "--connect", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env=child_env())
-    try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and os.getpriority(os.PRIO_PROCESS, proc.pid) != os.getpriority(os.PRIO_PROCESS, 0) + 4:
-            time.sleep(0.05)
-        assert Path(f"/proc/{proc.pid}/autogroup").read_text() == before  # this test's session, unchanged
-    finally:
-        proc.terminate()  # not a process group leader: by pid
-        proc.wait(timeout=20)
-    assert autogroup.read_text() == before

@@ -45,7 +45,7 @@ def test_machine_cpu_counts_steal_inside_busy_inside_total():
 
 
 def test_the_table_warns_when_the_host_starved_the_machine():
-    host = {"cpus": 2, "loadavg_before": [0, 0, 0], "loadavg_after": [1, 1, 1], "bench_cpu_s": 1.0, "agent_nice": 5}
+    host = {"cpus": 2, "loadavg_before": [0, 0, 0], "loadavg_after": [1, 1, 1], "bench_cpu_s": 1.0}
     calm = format_table({"host": {**host, "steal_pct": 0.4, "starved": False}})
     starved = format_table({"host": {**host, "steal_pct": 21.7, "starved": True}})
     assert "steal 0.4 %" in calm and "warning" not in calm

@@ -202,8 +202,13 @@ def test_cache_returns_same_object_per_key() -> None:
     assert cached_solution(1, 0.1, 15, 2, 2) is first  # 1 and 1.0 are one key
     info = cached_solution.cache_info()
     assert (info.hits, info.misses) == (2, 1)
-    for other in [(1.5, 0.1, 15, 2.0, 2), (1.0, 0.2, 15, 2.0, 2), (1.0, 0.1, 16, 2.0, 2), (1.0, 0.1, 15, 3.0, 2),
-                  (1.0, 0.1, 15, 2.0, 3)]:
+    for other in [
+        (1.5, 0.1, 15, 2.0, 2),
+        (1.0, 0.2, 15, 2.0, 2),
+        (1.0, 0.1, 16, 2.0, 2),
+        (1.0, 0.1, 15, 3.0, 2),
+        (1.0, 0.1, 15, 2.0, 3),
+    ]:
         sol = cached_solution(*other)
         assert sol is not first
         assert (sol.alpha, sol.dt, sol.horizon, sol.w_f, sol.d) == other

@@ -119,7 +119,9 @@ def test_two_diracs_against_two_diracs():
     a, b = np.array([0.0, 0.0]), np.array([4.0, 0.0])
     c, d = np.array([1.0, 1.0]), np.array([3.0, -2.0])
     want = np.sqrt(min(np.sum((a - c) ** 2) + np.sum((b - d) ** 2), np.sum((a - d) ** 2) + np.sum((b - c) ** 2)) / 2)
-    assert w2(E, np.stack([a, b]), 1.0, np.stack([c, d]), [0.5, 0.5], support="points") == pytest.approx(want, rel=1e-12)
+    assert w2(E, np.stack([a, b]), 1.0, np.stack([c, d]), [0.5, 0.5], support="points") == pytest.approx(
+        want, rel=1e-12
+    )
 
 
 # ---------------------------------------------------------- basic properties
@@ -139,7 +141,9 @@ def test_w2_is_symmetric(seed, manifold):
     rng = np.random.default_rng(seed)
     x, y = manifold.random_uniform(25, rng), manifold.random_uniform(30, rng)
     wx, wy = random_weights(rng, 25), random_weights(rng, 30)
-    assert w2(manifold, x, wx, y, wy, support="points") == pytest.approx(w2(manifold, y, wy, x, wx, support="points"), rel=1e-9)
+    assert w2(manifold, x, wx, y, wy, support="points") == pytest.approx(
+        w2(manifold, y, wy, x, wx, support="points"), rel=1e-9
+    )
 
 
 @settings(max_examples=15, deadline=None)

@@ -136,7 +136,12 @@ def test_mixture_rejects_bad_sigmas_and_centres():
 
 # ------------------------------------------------------------------- files
 @settings(max_examples=20, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 40), suffix=st.sampled_from([".npy", ".csv"]), r=st.floats(0.1, 50.0))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 40),
+    suffix=st.sampled_from([".npy", ".csv"]),
+    r=st.floats(0.1, 50.0),
+)
 def test_save_then_load_round_trip(tmp_path_factory, seed, n, suffix, r):
     rng = np.random.default_rng(seed)
     S = Sphere(r)
@@ -184,7 +189,11 @@ def test_points_within_tolerance_are_projected(tmp_path):
 @pytest.mark.parametrize(
     "name, text, match",
     [
-        ("off.csv", "0,0,1\n0,0,1.01\n", r"off.csv: row 1: point .* is 0.01 off Sphere\(radius=1\) \(tolerance 1e-06\)"),
+        (
+            "off.csv",
+            "0,0,1\n0,0,1.01\n",
+            r"off.csv: row 1: point .* is 0.01 off Sphere\(radius=1\) \(tolerance 1e-06\)",
+        ),
         ("nan.csv", "0,0,1\nnan,0,1\n", r"nan.csv: row 1: NaN or infinity"),
         ("inf.csv", "x,y,z\n0,0,1\n0,inf,1\n", r"inf.csv: row 1: NaN or infinity"),
         ("neg.csv", "0,0,1,0.5\n1,0,0,-0.5\n", r"neg.csv: row 1: negative weight"),

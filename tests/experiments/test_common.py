@@ -41,8 +41,15 @@ def test_loglog_fit_interval_covers_a_noisy_slope():
     assert fit.slope_ci[0] < 3.0 < fit.slope_ci[1]
 
 
-@pytest.mark.parametrize("x, y, match", [([1, 2], [1, 2], "at least 3"), ([1, 2, -3], [1, 2, 3], "positive"),
-                                         ([1, 1, 1], [1, 2, 3], "all x are equal"), ([1, 2, 3], [1, 2], "differ")])
+@pytest.mark.parametrize(
+    "x, y, match",
+    [
+        ([1, 2], [1, 2], "at least 3"),
+        ([1, 2, -3], [1, 2, 3], "positive"),
+        ([1, 1, 1], [1, 2, 3], "all x are equal"),
+        ([1, 2, 3], [1, 2], "differ"),
+    ],
+)
 def test_loglog_fit_rejects_bad_input(x, y, match):
     with pytest.raises(ValueError, match=match):
         common.loglog_fit(x, y)

@@ -18,8 +18,16 @@ DT = 0.1
 def test_quick_run_meets_the_acceptance(tmp_path):
     r, out = run_quick("descent", tmp_path)
     assert (out / "descent.png").is_file()
-    keys = ("c1", "c2", "C7", "rho_star", "fraction_bound_holds", "fraction_aligned",
-            "fraction_bound_holds_given_alignment", "fraction_bound_holds_all_steps")
+    keys = (
+        "c1",
+        "c2",
+        "C7",
+        "rho_star",
+        "fraction_bound_holds",
+        "fraction_aligned",
+        "fraction_bound_holds_given_alignment",
+        "fraction_bound_holds_all_steps",
+    )
     assert not all_finite({k: r[k] for k in keys})
     # The acceptance, on the steps the theorem covers (the tracking phase inside rho*).
     assert r["c1"] > 0

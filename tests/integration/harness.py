@@ -69,8 +69,14 @@ def run_benchmark(args: list[str], runs: Path, timeout: float) -> tuple[int, str
     """
     from rd2oc_swarm.runtime.processes import stop_foreign
 
-    proc = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env=child_env())
+    proc = subprocess.Popen(
+        [sys.executable, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        env=child_env(),
+    )
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -86,6 +92,7 @@ def run_benchmark(args: list[str], runs: Path, timeout: float) -> tuple[int, str
                     os.kill(pid, signal.SIGCONT)
         left = stop_foreign(pids, timeouts=(5.0, 3.0, 2.0))
     return proc.returncode, out, err, left
+
 
 class Lines:
     """Collects a pipe's lines on a thread."""
@@ -130,10 +137,22 @@ class Launched:
         self.swarm = swarm_name()
         self.run_dir = tmp_path / "run"
         self.module = cli_module()
-        cmd = [sys.executable, "-m", self.module, "launch", "--swarm", self.swarm, "--listen", self.endpoint,
-               "--out", str(self.run_dir), *args]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                     start_new_session=True, env=child_env())
+        cmd = [
+            sys.executable,
+            "-m",
+            self.module,
+            "launch",
+            "--swarm",
+            self.swarm,
+            "--listen",
+            self.endpoint,
+            "--out",
+            str(self.run_dir),
+            *args,
+        ]
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, env=child_env()
+        )
         self.out = Lines(self.proc.stdout)
         self.err = Lines(self.proc.stderr)
         self._session: Any = None
@@ -143,7 +162,9 @@ class Launched:
     def wait_ready(self, timeout: float = 90.0) -> None:
         def ready() -> bool:
             if self.proc.poll() is not None:
-                raise AssertionError(f"launch exited with {self.proc.returncode}:\n{self.out.text()}\n{self.err.text()}\n{self.logs()}")
+                raise AssertionError(
+                    f"launch exited with {self.proc.returncode}:\n{self.out.text()}\n{self.err.text()}\n{self.logs()}"
+                )
             return self.out.has(lambda s: s.startswith("swarm ") and " ready: " in s)
 
         wait_until(ready, timeout, "the swarm's ready line")
@@ -153,7 +174,9 @@ class Launched:
         try:
             return self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            raise AssertionError(f"launch still running after {timeout:g} s:\n{self.err.text()}\n{self.logs()}") from None
+            raise AssertionError(
+                f"launch still running after {timeout:g} s:\n{self.err.text()}\n{self.logs()}"
+            ) from None
 
     @property
     def session(self) -> Any:
@@ -175,7 +198,9 @@ class Launched:
     def wait_status(self, pred: Callable[[dict[str, Any]], bool], timeout: float, what: str) -> dict[str, Any]:
         def check() -> dict[str, Any] | None:
             if self.proc.poll() is not None:
-                raise AssertionError(f"launch exited with {self.proc.returncode} while waiting for {what}:\n{self.err.text()}")
+                raise AssertionError(
+                    f"launch exited with {self.proc.returncode} while waiting for {what}:\n{self.err.text()}"
+                )
             s = self.status()
             return s if s is not None and pred(s) else None
 

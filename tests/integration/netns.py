@@ -34,7 +34,7 @@ from benchmarks.namespaces import Star, remove_stale, unavailable_reason
 from benchmarks.watch import StatusWatcher
 from rd2oc_swarm.runtime.admin import admin_request
 from rd2oc_swarm.runtime.processes import child_env
-from rd2oc_swarm.wire.protocol import encode_stop_request
+from rd2oc_swarm.wire import messages
 
 from .harness import Lines, swarm_name, wait_until
 
@@ -84,8 +84,15 @@ class HostSwarm:
         Further ``launch`` options for the hub and for every leaf.
     """
 
-    def __init__(self, star: Star, tmp_path: Path, scenario_args: Sequence[str], ids: Sequence[Sequence[int]],
-                 hub_args: Sequence[str] = (), leaf_args: Sequence[str] = ()) -> None:
+    def __init__(
+        self,
+        star: Star,
+        tmp_path: Path,
+        scenario_args: Sequence[str],
+        ids: Sequence[Sequence[int]],
+        hub_args: Sequence[str] = (),
+        leaf_args: Sequence[str] = (),
+    ) -> None:
         self.star = star
         self.swarm = swarm_name()
         self.tmp_path = tmp_path
@@ -124,10 +131,13 @@ class HostSwarm:
 
     def wait_ready(self, timeout: float = 90.0) -> None:
         """Wait for every launcher's ready line."""
+
         def ready() -> bool:
             for x in self.launchers:
                 if x.proc.poll() is not None:
-                    raise AssertionError(f"{x.name} exited with {x.proc.returncode} before it was ready:\n{self.text()}")
+                    raise AssertionError(
+                        f"{x.name} exited with {x.proc.returncode} before it was ready:\n{self.text()}"
+                    )
             return all(x.out.has(lambda s: s.startswith("swarm ") and " ready: " in s) for x in self.launchers)
 
         wait_until(ready, timeout, "every host's ready line")
@@ -152,7 +162,9 @@ class HostSwarm:
 
     def stop(self) -> None:
         """Ask the world to end the run (``rd2oc-swarm stop``)."""
-        admin_request(self.watch.session, self.swarm, "stop", encode_stop_request(self.swarm), timeout=5.0)
+        admin_request(
+            self.watch.session, self.swarm, "stop", messages.encode(messages.StopRequest(swarm=self.swarm)), timeout=5.0
+        )
 
     # ------------------------------------------------------------ cleanup
     def close(self) -> list[str]:

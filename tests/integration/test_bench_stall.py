@@ -23,8 +23,28 @@ AGENTS, STEPS, AT, FREEZE_MS = 3, 30, 8, 300
 def test_a_stop_of_every_process_shows_as_one_long_tick_and_an_overrun(tmp_path):
     runs = tmp_path / "runs"
     code, out, err, left = run_benchmark(
-        ["-m", "benchmarks.stall", "--agents", str(AGENTS), "--steps", str(STEPS), "--samples", "120",
-         "--at", str(AT), "--freeze", str(FREEZE_MS), "--interval", "0.2", "--keep", str(runs), "--json"], runs, 100)
+        [
+            "-m",
+            "benchmarks.stall",
+            "--agents",
+            str(AGENTS),
+            "--steps",
+            str(STEPS),
+            "--samples",
+            "120",
+            "--at",
+            str(AT),
+            "--freeze",
+            str(FREEZE_MS),
+            "--interval",
+            "0.2",
+            "--keep",
+            str(runs),
+            "--json",
+        ],
+        runs,
+        100,
+    )
     assert code == 0, err[-3000:]
     assert not left, f"processes left running: {left}"
     r = json.loads(out.strip().splitlines()[-1])

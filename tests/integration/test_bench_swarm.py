@@ -88,7 +88,8 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
 
     assert 0.0 <= result["host"]["steal_pct"] <= 100.0
     assert result["host"]["starved"] == (result["host"]["steal_pct"] > 5.0)
-    rt = result["realtime"]
+    assert [r["agents"] for r in result["realtime"]] == [AGENTS]
+    rt = result["realtime"][0]
     assert (rt["agents"], rt["steps"], rt["repeat"]) == (AGENTS, STEPS, 2)
     assert rt["dt"] == named_scenario("paper").dt
     shares = [b["missed_pct"] for b in rt["runs"]]
@@ -101,11 +102,19 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
         assert sum(n for _, n in b["missed_ticks"]) == b["misses"]  # (a short run: fewer ticks with misses than listed)
         assert b["first_missed_tick"] == (b["missed_ticks"][0][0] if b["missed_ticks"] else None)
         assert 0 <= b["latency_p50_ms"] <= b["latency_p99_ms"]
+        c = b["per_agent_tick_ms"]
+        assert c["swarm"] == pytest.approx(c["agents"] + c["world"] + c["router"])
+        assert c["agents"] > 0 and c["world"] > 0 and b["overruns"] >= 0
+        assert b["tick_ms"]["p50"] <= b["tick_ms"]["p90"] <= b["tick_ms"]["p99"] <= b["tick_ms"]["max"]
     assert rt["agent_goal_met_all_runs"] == all(b["agent_hwm_mb_max"] <= 60.0 for b in rt["runs"])
     assert rt["runs"][rt["median_run"]]["agent_hwm_mb_max"] == rt["memory"]["agents"]["hwm_mb"]["max"]
     _check_launch(rt, AGENTS, STEPS, probed=True)
-    assert sorted(p.name for p in runs.iterdir() if p.name.startswith("realtime")) == ["realtime-0", "realtime-1"]
-    table = format_table(result)  # the same figures as text: every run, then the median one in detail
+    assert sorted(p.name for p in runs.iterdir() if p.name.startswith("realtime")) == [
+        f"realtime-{AGENTS}-0",
+        f"realtime-{AGENTS}-1",
+    ]
+    table = format_table(result)  # the same figures as text: a line per size, every run, the median one in detail
+    assert any(line.split()[:2] == [str(AGENTS), f"{rt['missed_pct_median']:.2f}"] for line in table.splitlines())
     assert "run 1: missed" in table and "run 2: missed" in table
     assert f"the median run (run {rt['median_run'] + 1}) in detail" in table
     assert f"({rt['runs_meeting_goal']} of 2 runs under it)" in table
@@ -117,6 +126,7 @@ def test_tiny_benchmark_prints_consistent_json(tmp_path):
         (["--repeat", "0"], "--repeat: expected a positive integer"),
         (["--realtime-repeat", "0"], "--realtime-repeat: expected a positive integer"),
         (["--realtime-agents", "-1"], "--realtime-agents: expected a positive integer"),
+        (["--realtime-agents", "8,0"], "--realtime-agents: expected a positive integer, got 0"),
         (["--samples", "0"], "--samples: expected a positive integer"),
         (["--interval", "0"], "--interval: expected a positive number"),
         (["--timeout", "inf"], "--timeout: expected a positive number"),

@@ -27,12 +27,14 @@ def _env() -> dict[str, str]:
 
 @pytest.mark.timeout(30)
 def test_the_script_runs_this_checkouts_cli_from_any_folder(tmp_path):
-    r = subprocess.run(["sh", str(SCRIPT), "--help"], capture_output=True, text=True, env=_env(), cwd=tmp_path,
-                       timeout=20)
+    r = subprocess.run(
+        ["sh", str(SCRIPT), "--help"], capture_output=True, text=True, env=_env(), cwd=tmp_path, timeout=20
+    )
     assert r.returncode == 0, r.stderr
     assert "launch" in r.stdout and "simulate" in r.stdout
-    bad = subprocess.run(["sh", str(SCRIPT), "no-such-command"], capture_output=True, text=True, env=_env(),
-                         cwd=tmp_path, timeout=20)
+    bad = subprocess.run(
+        ["sh", str(SCRIPT), "no-such-command"], capture_output=True, text=True, env=_env(), cwd=tmp_path, timeout=20
+    )
     assert bad.returncode == 2 and "no-such-command" in bad.stderr
 
 

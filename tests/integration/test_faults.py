@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from benchmarks.watch import free_tcp_endpoint
+from rd2oc_swarm.coverage.delta import Delta, Versions
+from rd2oc_swarm.errors import ProtocolError
 from rd2oc_swarm.runs.plot import plot_trajectories
 from rd2oc_swarm.runs.records import load_run
 from rd2oc_swarm.runs.runlog import load_any
@@ -24,7 +26,7 @@ from rd2oc_swarm.runtime.processes import (
 from rd2oc_swarm.runtime.router import READY_PREFIX
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
-from rd2oc_swarm.wire import bus, keys, protocol
+from rd2oc_swarm.wire import bus, keys, messages
 
 from .harness import Launched, swarm_name, wait_until
 
@@ -32,29 +34,115 @@ pytestmark = pytest.mark.integration
 
 
 def _garbage(swarm: str, agent_id: int) -> list[bytes]:
-    """Payloads that must all fail validation: noise, wrong envelopes, bad values, truncations."""
-    good_state = protocol.encode_state(protocol.StateMsg(swarm=swarm, id=agent_id, tick=1, t=0.1,
-                                                         x=np.array([0.0, 0.0, 1.0]), v=np.zeros(3)))
+    """Payloads that must all fail validation, as a state and as a control: noise, wrong envelopes, bad values,
+    truncations, and a well-formed message of the previous schema."""
+    f8 = lambda v: np.asarray(v, dtype="<f8").tobytes()
+    i8 = lambda v: np.asarray(v, dtype="<i8").tobytes()
+    good_state = messages.encode_state(
+        swarm, agent_id, 1, 0.1, np.array([0.0, 0.0, 1.0]), np.zeros(3), False, [], None, messages.EMPTY_DELTA
+    )
     obj = msgpack.unpackb(good_state, raw=False)
     rng = np.random.default_rng(agent_id)
-    out = [b"", b"\x00", b"\xc1\xc1", rng.bytes(64), msgpack.packb([1, 2, 3]), msgpack.packb("hello"),
-           good_state[: len(good_state) // 2]]
-    for change in ({"schema": 99}, {"swarm": "elsewhere"}, {"id": 2**31}, {"tick": -5},
-                   {"x": [float("nan"), 0.0, 1.0]}, {"x": [1e308, -1e308, 1e308]}, {"x": {"dtype": "|O", "shape": [3], "data": b"xxx"}},
-                   {"u": [float("inf"), 0.0, 0.0], "delta": {"n": 1, "agents": "no"}}, {"inbox": "nope"}):
+    out = [
+        b"",
+        b"\x00",
+        b"\xc1\xc1",
+        rng.bytes(64),
+        msgpack.packb([1, 2, 3]),
+        msgpack.packb("hello"),
+        good_state[: len(good_state) // 2],
+    ]
+    for change in (
+        {"schema": 99},
+        {"schema": messages.SCHEMA_VERSION - 1},
+        {"swarm": "elsewhere"},
+        {"id": 2**31},
+        {"tick": -5},
+        {"x": f8([float("nan"), 0.0, 1.0])},
+        {"x": f8([1e308, -1e308, 1e308])},
+        {"x": {"dtype": "|O", "shape": [3], "data": b"xxx"}},
+        {"x": f8([0.0, 1.0])},
+        {"v": b"\x00" * 7},
+        {"inbox": "nope"},
+        {"inbox": {"parts": i8([0, 1, 0, 1]), "idx": b"", "val": b"", "stamp": b""}},
+        {"heard": i8([2, 1])},
+    ):
         bad = dict(obj)
         bad.update(change)
-        if "u" in change:  # a control message's fields, broken
-            bad = {"schema": protocol.SCHEMA_VERSION, "swarm": swarm, "id": agent_id, "tick": 0, "u": change["u"], "delta": change["delta"],
-                   "done": False, "pid": 1}
         out.append(msgpack.packb(bad, use_bin_type=True))
+    # a control whose fields are broken: an infinite acceleration, a delta entry beyond the samples
+    control = msgpack.unpackb(
+        messages.encode_control(swarm, agent_id, 0, np.zeros(3), Delta.empty(), Versions.of({}), done=False, pid=1),
+        raw=False,
+    )
+    out.append(msgpack.packb({**control, "u": f8([float("inf"), 0.0, 0.0])}, use_bin_type=True))
+    out.append(
+        msgpack.packb(
+            {
+                **control,
+                "delta": {"parts": i8([agent_id, 1, 0, 1, 1]), "idx": i8([10**6]), "val": f8([0.1]), "stamp": i8([1])},
+            },
+            use_bin_type=True,
+        )
+    )
+    # schema 2's messages (arrays as lists, the ledger-delta map), well-formed in their day
+    old = {"schema": 2, "swarm": swarm, "id": agent_id, "tick": 1}
+    out.append(
+        msgpack.packb(
+            {
+                **old,
+                "t": 0.1,
+                "x": [0.0, 0.0, 1.0],
+                "v": [0.0, 0.0, 0.0],
+                "final": False,
+                "inbox": {"n": 80, "senders": [], "agents": {}},
+            },
+            use_bin_type=True,
+        )
+    )
+    out.append(
+        msgpack.packb(
+            {**old, "u": [0.0, 0.0, 0.0], "delta": {"n": 80, "agents": {}}, "done": False, "pid": 1}, use_bin_type=True
+        )
+    )
     return out
+
+
+def test_every_garbage_payload_fails_validation_as_a_state_and_as_a_control():
+    """The premise of the test below, checked in process: an agent refuses each payload as a state (counted),
+    and each fails to decode as a control."""
+    from agent.agent import AgentCore
+    from world.core import WorldCore
+
+    from ..world.helpers import SWARM, setup_for
+
+    core = WorldCore(named_scenario("sphere").with_overrides(agents=3, samples=80, steps=400, seed=5))
+    for i in (0, 1, 2, 999):
+        agent = AgentCore(SWARM, i, setup_for(core, i))
+        garbage = _garbage(SWARM, i)
+        for payload in garbage:
+            assert agent.handle(payload) == (None, False)
+            with pytest.raises(ProtocolError):
+                messages.decode_control(payload, SWARM, i, 3, 80)
+        assert agent.rejected == len(garbage) and agent.last_tick == -1
 
 
 @pytest.mark.timeout(180)
 def test_garbage_on_every_key_is_counted_and_moves_nothing(tmp_path):
-    args = ["--scenario", "sphere", "--agents", "3", "--samples", "80", "--steps", "400", "--seed", "5",
-            "--tick-timeout", "20"]
+    args = [
+        "--scenario",
+        "sphere",
+        "--agents",
+        "3",
+        "--samples",
+        "80",
+        "--steps",
+        "400",
+        "--seed",
+        "5",
+        "--tick-timeout",
+        "20",
+    ]
     sw = Launched(tmp_path, *args, "--no-plot")
     try:
         sw.wait_ready()
@@ -103,13 +191,36 @@ def test_agents_exit_cleanly_when_the_world_is_killed_and_the_cut_run_plots(tmp_
     router = spawn(python_module("rd2oc_swarm.runtime.router", "--listen", ep), logs / "router.log")
     procs = [router]
     try:
-        wait_until(lambda: router.poll() is None and READY_PREFIX.encode() in (logs / "router.log").read_bytes(), 30,
-                   "the router")
-        world = spawn(python_module("world", "--swarm", swarm, "--connect", ep, "--out", str(run_dir), "--scenario",
-                                    "sphere", "--agents", "3", "--samples", "60", "--steps", "100000", "--no-plot"),
-                      logs / "world.log")
-        agents = [spawn(agent_command(swarm, i, [ep], extra=["--world-timeout", "2"]), logs / f"agent-{i}.log")
-                  for i in range(3)]
+        wait_until(
+            lambda: router.poll() is None and READY_PREFIX.encode() in (logs / "router.log").read_bytes(),
+            30,
+            "the router",
+        )
+        world = spawn(
+            python_module(
+                "world",
+                "--swarm",
+                swarm,
+                "--connect",
+                ep,
+                "--out",
+                str(run_dir),
+                "--scenario",
+                "sphere",
+                "--agents",
+                "3",
+                "--samples",
+                "60",
+                "--steps",
+                "100000",
+                "--no-plot",
+            ),
+            logs / "world.log",
+        )
+        agents = [
+            spawn(agent_command(swarm, i, [ep], extra=["--world-timeout", "2"]), logs / f"agent-{i}.log")
+            for i in range(3)
+        ]
         procs += [world, *agents]
         conf = bus.zenoh_config("client", connect=[ep])
         with bus.open_session(conf, wait_s=5) as session:

@@ -14,8 +14,7 @@ import pytest
 from benchmarks.watch import free_tcp_endpoint
 from rd2oc_swarm.runtime.admin import AdminError, admin_request, query_status
 from rd2oc_swarm.runtime.processes import child_env, pid_runs
-from rd2oc_swarm.wire import bus
-from rd2oc_swarm.wire.protocol import encode_stop_request
+from rd2oc_swarm.wire import bus, messages
 
 from .harness import Lines, swarm_name, wait_until
 
@@ -74,7 +73,7 @@ def test_world_host_and_two_agent_launchers_then_ctrl_c_of_one(tmp_path):
         assert _agent(later, 0)["alive"] and _agent(later, 1)["alive"]
         assert hub.proc.poll() is None and a.proc.poll() is None
 
-        admin_request(session, swarm, "stop", encode_stop_request(swarm), timeout=5.0)
+        admin_request(session, swarm, "stop", messages.encode(messages.StopRequest(swarm=swarm)), timeout=5.0)
         assert hub.proc.wait(timeout=60) == 0, hub.text()
         assert a.proc.wait(timeout=30) == 0, a.text()
         assert a.out.has(lambda s: s.startswith("agents 0-1 ended, all with exit code 0")), a.text()

@@ -82,8 +82,9 @@ def test_cut_link_stalls_that_hosts_agents_and_they_rejoin(swarm_over, hosts):
         assert all(agent(cut, i)["alive"] for i in C), cut["agents"]
         later = sw.wait_status(lambda s: s["tick"] >= cut["tick"] + 20, 30, "ticks going on with host C's agents")
         assert all(agent(later, i)["alive"] and agent(later, i)["misses"] == 0 for i in C), later["agents"]
-        assert all(not agent(later, i)["alive"] and agent(later, i)["x"] == agent(cut, i)["x"] for i in B), \
+        assert all(not agent(later, i)["alive"] and agent(later, i)["x"] == agent(cut, i)["x"] for i in B), (
             "host B's agents moved while cut off"
+        )
     finally:
         hosts.set_link(0, up=True)
 

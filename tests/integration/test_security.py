@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from benchmarks.watch import free_tcp_endpoint
-from rd2oc_swarm.coverage.ledger import LedgerDelta
+from rd2oc_swarm.coverage.delta import Delta, Versions
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.runs.records import load_run
 from rd2oc_swarm.runtime.admin import AdminError, query_status
@@ -29,7 +29,7 @@ from rd2oc_swarm.runtime.processes import python_module, spawn, stop_processes
 from rd2oc_swarm.runtime.router import READY_PREFIX
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
-from rd2oc_swarm.wire import auth, bus, keys, protocol
+from rd2oc_swarm.wire import auth, bus, keys, messages
 
 from .harness import Launched, cli_module, swarm_name, wait_until
 
@@ -44,8 +44,12 @@ class SecureRouter:
 
     def __init__(self, tmp_path: Path) -> None:
         self.tls = tmp_path / "tls"
-        subprocess.run(["sh", str(DEPLOY / "make-certs.sh"), str(self.tls), "localhost", "127.0.0.1"], check=True,
-                       capture_output=True, timeout=60)
+        subprocess.run(
+            ["sh", str(DEPLOY / "make-certs.sh"), str(self.tls), "localhost", "127.0.0.1"],
+            check=True,
+            capture_output=True,
+            timeout=60,
+        )
         self.passwords = {u: secrets.token_hex(12) for u in USERS}
         users = tmp_path / "users.txt"
         users.write_text("".join(f"{u}:{p}\n" for u, p in self.passwords.items()))
@@ -121,8 +125,12 @@ def test_a_client_without_credentials_or_the_ca_cannot_open_a_session(router):
     _cannot_open(router.conf("intruder", password="guess"))
     _cannot_open(router.conf("operator", ca=False))  # the router's certificate cannot be checked
     other = router.tls.parent / "other-ca"
-    subprocess.run(["sh", str(DEPLOY / "make-certs.sh"), str(other), "localhost", "127.0.0.1"], check=True,
-                   capture_output=True, timeout=60)
+    subprocess.run(
+        ["sh", str(DEPLOY / "make-certs.sh"), str(other), "localhost", "127.0.0.1"],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
     trusting_another = router.conf("operator")
     trusting_another.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(other / "ca.pem")))
     _cannot_open(trusting_another)  # a router its CA did not certify
@@ -131,9 +139,22 @@ def test_a_client_without_credentials_or_the_ca_cannot_open_a_session(router):
         bus.zenoh_config("client", overrides=[("transport/auth/usrpwd/user", '"operator"')])
     with pytest.raises(ConfigError, match=r"root_ca_certificate: no such file '/nonexistent/ca.pem'"):
         bus.zenoh_config("client", overrides=[("transport/link/tls/root_ca_certificate", '"/nonexistent/ca.pem"')])
-    status = subprocess.run([sys.executable, "-m", "rd2oc_swarm.cli", "status", "--swarm", "s", "--timeout", "1",
-                             *router.client_args("operator", password="wrong")],
-                            capture_output=True, text=True, timeout=60)
+    status = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rd2oc_swarm.cli",
+            "status",
+            "--swarm",
+            "s",
+            "--timeout",
+            "1",
+            *router.client_args("operator", password="wrong"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert status.returncode == 1 and "cannot open a zenoh session" in status.stderr
 
 
@@ -144,15 +165,21 @@ def test_the_router_keeps_the_agents_user_off_the_worlds_keys(router):
     with bus.open_session(router.conf("world"), wait_s=5.0) as world, \
             bus.open_session(router.conf("agent"), wait_s=5.0) as agent, \
             bus.open_session(router.conf("operator"), wait_s=5.0) as operator:  # fmt: skip
-        declared = [world.declare_subscriber(f"rd2oc/{sw}/agent/**", lambda s: seen.put((str(s.key_expr), s.payload.to_bytes())))]
+        declared = [
+            world.declare_subscriber(
+                f"rd2oc/{sw}/agent/**", lambda s: seen.put((str(s.key_expr), s.payload.to_bytes()))
+            )
+        ]
         for verb in ("status", "stop"):
             key = keys.admin_key(sw, verb)
             declared.append(world.declare_queryable(key, lambda q, key=key: q.reply(key, b"world")))
         fake = agent.declare_queryable(keys.setup_key(sw), lambda q: q.reply(keys.setup_key(sw), b"fake"))
         probe_key = f"rd2oc/{sw}/agent/0/probe"
         probe = agent.declare_queryable(probe_key, lambda q: q.reply(probe_key, b"probe"))  # allowed, declared after
-        tokens = [agent.liveliness().declare_token(keys.world_alive_key(sw)),  # denied
-                  agent.liveliness().declare_token(keys.alive_key(sw, 1))]  # allowed, declared after
+        tokens = [
+            agent.liveliness().declare_token(keys.world_alive_key(sw)),  # denied
+            agent.liveliness().declare_token(keys.alive_key(sw, 1)),
+        ]  # allowed, declared after
 
         def answers(session, verb_key) -> list[bytes]:
             return [r.ok.payload.to_bytes() for r in session.get(verb_key, timeout=2.0) if r.ok is not None]
@@ -184,33 +211,81 @@ def test_the_router_keeps_the_agents_user_off_the_worlds_keys(router):
 
 def _agent_key_file(tmp_path: Path, master: Path, swarm: str, i: int) -> Path:
     out = tmp_path / f"agent-{i}.key"
-    r = subprocess.run([sys.executable, "-m", "rd2oc_swarm.cli", "keys", "agent", "--master", str(master), "--swarm",
-                        swarm, "--id", str(i), "--out", str(out)], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rd2oc_swarm.cli",
+            "keys",
+            "agent",
+            "--master",
+            str(master),
+            "--swarm",
+            swarm,
+            "--id",
+            str(i),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     return out
 
 
 def _forged_control(swarm: str, i: int, tick: int) -> bytes:
     big = np.array([50.0, -50.0, 0.0])  # were it applied, the agent would leave the simulator's path at once
-    return protocol.encode_control(protocol.ControlMsg(swarm=swarm, id=i, tick=tick, u=big, delta=LedgerDelta(80, {}),
-                                                       pid=1))
+    return messages.encode_control(swarm, i, tick, big, Delta.empty(), Versions.of({}), done=False, pid=1)
 
 
 @pytest.mark.timeout(120)
 def test_a_signed_mission_over_tls_ends_and_impersonators_are_rejected_and_counted(router, tmp_path):
     sw, steps, team = swarm_name(), 300, 3
     master = tmp_path / "master.key"
-    r = subprocess.run([sys.executable, "-m", "rd2oc_swarm.cli", "keys", "new", str(master)], capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "rd2oc_swarm.cli", "keys", "new", str(master)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     logs, run_dir = tmp_path / "logs", tmp_path / "run"
     scenario = ["--scenario", "sphere", "--agents", str(team), "--samples", "80", "--steps", str(steps), "--seed", "5"]
-    world = router.start(python_module("world", "--swarm", sw, "--out", str(run_dir), *scenario, "--tick-timeout", "20",
-                                       "--no-plot", "--key-file", str(master), *router.client_args("world")),
-                         logs / "world.log")
-    agents = [router.start(python_module("agent", "--swarm", sw, "--id", str(i), "--key-file",
-                                         str(_agent_key_file(tmp_path, master, sw, i)), *router.client_args("agent")),
-                           logs / f"agent-{i}.log") for i in range(team)]
+    world = router.start(
+        python_module(
+            "world",
+            "--swarm",
+            sw,
+            "--out",
+            str(run_dir),
+            *scenario,
+            "--tick-timeout",
+            "20",
+            "--no-plot",
+            "--key-file",
+            str(master),
+            *router.client_args("world"),
+        ),
+        logs / "world.log",
+    )
+    agents = [
+        router.start(
+            python_module(
+                "agent",
+                "--swarm",
+                sw,
+                "--id",
+                str(i),
+                "--key-file",
+                str(_agent_key_file(tmp_path, master, sw, i)),
+                *router.client_args("agent"),
+            ),
+            logs / f"agent-{i}.log",
+        )
+        for i in range(team)
+    ]
     key1 = auth.read_agent_key(tmp_path / "agent-1.key", sw, 1)  # what the impersonating agent 1 holds
     states: queue.Queue = queue.Queue()
     forged_controls = forged_states = 0
@@ -226,12 +301,15 @@ def test_a_signed_mission_over_tls_ends_and_impersonators_are_rejected_and_count
             seen_ticks.append(tick)
             plain = _forged_control(sw, 0, tick)
             imp.put(keys.control_key(sw, 0), plain)  # unsigned
-            imp.put(keys.control_key(sw, 0), protocol.encode_signed(plain, "control", sw, 0, key1))  # 1's key
+            imp.put(keys.control_key(sw, 0), messages.encode_signed(plain, "control", sw, 0, key1))  # 1's key
             forged_controls += 2
-            state = protocol.encode_state(protocol.StateMsg(swarm=sw, id=1, tick=tick + 1, t=0.0,
-                                                            x=np.array([0.0, 0.0, 1.0]), v=np.zeros(3)))
+            state = messages.encode_state(
+                sw, 1, tick + 1, 0.0, np.array([0.0, 0.0, 1.0]), np.zeros(3), False, [], None, messages.EMPTY_DELTA
+            )
             forger.put(keys.state_key(sw, 1), state)  # unsigned
-            forger.put(keys.state_key(sw, 1), protocol.encode_signed(state, "state", sw, 1, key1[::-1]))  # a guessed key
+            forger.put(
+                keys.state_key(sw, 1), messages.encode_signed(state, "state", sw, 1, key1[::-1])
+            )  # a guessed key
             forged_states += 2
         sub.undeclare()
         with bus.open_session(router.conf("operator"), wait_s=5.0) as op:
@@ -250,7 +328,8 @@ def test_a_signed_mission_over_tls_ends_and_impersonators_are_rejected_and_count
     for i, a in enumerate(agents):
         assert a.wait(timeout=20) == 0, (logs / f"agent-{i}.log").read_text()
     world_log = (logs / "world.log").read_text()
-    assert "the MAC does not verify with agent 0's key" in world_log and "an unsigned message" in world_log
+    assert "the MAC does not verify with agent 0's key" in world_log
+    assert "signed control: Object missing required field `body`" in world_log  # the unsigned control
     agent1_log = (logs / "agent-1.log").read_text()
     assert "the MAC does not verify with agent 1's key" in agent1_log and f"final tick {steps}: done" in agent1_log
     metrics, arrays = load_run(run_dir)
@@ -263,8 +342,24 @@ def test_a_signed_mission_over_tls_ends_and_impersonators_are_rejected_and_count
 @pytest.mark.timeout(120)
 def test_launch_with_a_master_key_gives_each_agent_its_own_key_and_keeps_none(tmp_path):
     master = auth.write_master(tmp_path / "master.key")
-    sw = Launched(tmp_path, "--key-file", str(master), "--scenario", "sphere", "--agents", "3", "--samples", "60",
-                  "--steps", "150", "--seed", "2", "--tick-timeout", "20", "--no-plot")
+    sw = Launched(
+        tmp_path,
+        "--key-file",
+        str(master),
+        "--scenario",
+        "sphere",
+        "--agents",
+        "3",
+        "--samples",
+        "60",
+        "--steps",
+        "150",
+        "--seed",
+        "2",
+        "--tick-timeout",
+        "20",
+        "--no-plot",
+    )
     try:
         sw.wait_ready()
         files = sorted((sw.run_dir / "keys").iterdir())
@@ -295,7 +390,11 @@ def test_launch_refuses_a_bad_master_or_tls_file_before_starting_anything(tmp_pa
         conf = tmp_path / "client.json5"
         conf.write_text('{ transport: { link: { tls: { root_ca_certificate: "/nonexistent/ca.pem" } } } }')
         args, match = ["--zenoh-config", str(conf)], "root_ca_certificate: no such file '/nonexistent/ca.pem'"
-    r = subprocess.run([sys.executable, "-m", cli_module(), "launch", *args, "--out", str(tmp_path / "run")],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", cli_module(), "launch", *args, "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and match in r.stderr
     assert not (tmp_path / "run").exists()

@@ -60,8 +60,15 @@ class RawStarter:
     def __init__(self, tmp_path: Path) -> None:
         self.log = tmp_path / "starter.log"
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(python_module("agent.starter"), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=log, env=child_env(), start_new_session=True, text=True)
+            self.proc = subprocess.Popen(
+                python_module("agent.starter"),
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=log,
+                env=child_env(),
+                start_new_session=True,
+                text=True,
+            )
         self.lines: queue.Queue[dict[str, Any] | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
         self.children: list[int] = []
@@ -182,7 +189,7 @@ def test_forked_agent_answers_like_popen(tmp_path):
         assert victim.wait(timeout=20) == -signal.SIGKILL
         assert doomed.wait(timeout=30) == 3 == doomed.returncode
         for a in agents:  # polled, hence reaped: gone, and never signalled again
-            wait_until(lambda: (proc_state(a.pid) or ("", 0))[1] != starter.pid, 10, f"pid {a.pid} reaped")
+            wait_until(lambda a=a: (proc_state(a.pid) or ("", 0))[1] != starter.pid, 10, f"pid {a.pid} reaped")
             assert not signal_group(a, signal.SIGTERM)
             a.send_signal(signal.SIGTERM)  # a no-op, as Popen's after exit
         with pytest.raises(Exception, match="is not a child of this starter"):
@@ -208,8 +215,22 @@ def test_a_starter_that_fails_is_reported_not_ready(tmp_path):
 # ------------------------------------------------------------------ through launch
 @pytest.mark.timeout(120)
 def test_launch_reproduces_simulate_and_leaves_no_starter(launched):
-    sw = launched("--scenario", "paper", "--agents", "4", "--samples", "120", "--steps", "30", "--seed", "0",
-                  "--lockstep", "--tick-timeout", "20", "--no-plot")
+    sw = launched(
+        "--scenario",
+        "paper",
+        "--agents",
+        "4",
+        "--samples",
+        "120",
+        "--steps",
+        "30",
+        "--seed",
+        "0",
+        "--lockstep",
+        "--tick-timeout",
+        "20",
+        "--no-plot",
+    )
     assert sw.wait_exit(100) == 0, sw.err.text() + sw.logs()
     starter = sw.pids()["starter"]
     assert starter and not pid_runs(starter, "agent.starter")
@@ -246,8 +267,9 @@ def test_launch_forks_agents_and_ends_the_run_when_the_starter_is_killed(launche
 
     os.kill(starter, signal.SIGKILL)
     assert sw.wait_exit(90) == 1, sw.err.text()
-    assert sw.err.has(lambda x: f"agent starter (pid {starter}) died while its agents ran: killed by SIGKILL" in x), \
+    assert sw.err.has(lambda x: f"agent starter (pid {starter}) died while its agents ran: killed by SIGKILL" in x), (
         sw.err.text()
+    )
     assert not sw.running()
     assert not [pid for i, pid in pids["agents"].items() if pid_runs(pid, "agent", "--id", i)]
     assert (sw.run_dir / "metrics.json").is_file()  # the world still ran its final tick and wrote the run folder

@@ -27,8 +27,21 @@ pytestmark = pytest.mark.integration
 @pytest.mark.timeout(180)
 def test_lockstep_launch_reproduces_simulate(launched):
     # a generous tick timeout: on a loaded machine a slow tick must not become a miss
-    args = ["--scenario", "paper", "--agents", "4", "--samples", "120", "--steps", "100", "--seed", "0", "--lockstep",
-            "--tick-timeout", "20"]
+    args = [
+        "--scenario",
+        "paper",
+        "--agents",
+        "4",
+        "--samples",
+        "120",
+        "--steps",
+        "100",
+        "--seed",
+        "0",
+        "--lockstep",
+        "--tick-timeout",
+        "20",
+    ]
     sw = launched(*args)
     assert sw.wait_exit(150) == 0, sw.err.text() + sw.logs()
     assert sw.out.has(lambda s: s == f"run folder: {sw.run_dir}")
@@ -47,8 +60,9 @@ def test_lockstep_launch_reproduces_simulate(launched):
 
 @pytest.mark.timeout(180)
 def test_add_and_kill_at_runtime_then_ctrl_c_ends_everything(launched):
-    sw = launched("--scenario", "sphere", "--agents", "3", "--samples", "80", "--steps", "100000", "--realtime",
-                  "--no-plot")
+    sw = launched(
+        "--scenario", "sphere", "--agents", "3", "--samples", "80", "--steps", "100000", "--realtime", "--no-plot"
+    )
     sw.wait_ready()
     status = sw.wait_status(lambda s: s["tick"] >= 3, 30, "a few ticks")
     near = sw.agent(status, 0)["x"]

@@ -245,7 +245,9 @@ def ode_exp(axes: Sequence[float], x: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.asarray(flat).reshape(x.shape)
 
 
-def ode_exp_transport(axes: Sequence[float], x: np.ndarray, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ode_exp_transport(
+    axes: Sequence[float], x: np.ndarray, v: np.ndarray, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``(Exp_x(v), transport of w along it)`` for a batch.
 
     Parameters
@@ -421,7 +423,9 @@ def ellipse_arc_point(p: float, q: float, s: float) -> tuple[float, float]:
     """
 
     def arc(t: float) -> float:
-        return quad(lambda u: math.hypot(p * math.sin(u), q * math.cos(u)), 0.0, t, epsabs=1e-14, epsrel=1e-13, limit=200)[0]
+        return quad(
+            lambda u: math.hypot(p * math.sin(u), q * math.cos(u)), 0.0, t, epsabs=1e-14, epsrel=1e-13, limit=200
+        )[0]
 
     rest = math.fmod(s, arc(2 * math.pi))
     t = brentq(lambda t: arc(t) - rest, 0.0, 2 * math.pi, xtol=1e-15)
@@ -470,7 +474,9 @@ def area_cell(axes: Sequence[float], cos_theta: tuple[float, float], phi: tuple[
 
     def integrand(f: float, u: float) -> float:
         s2 = 1.0 - u * u
-        return math.sqrt(b * b * c * c * s2 * math.cos(f) ** 2 + a * a * c * c * s2 * math.sin(f) ** 2 + a * a * b * b * u * u)
+        return math.sqrt(
+            b * b * c * c * s2 * math.cos(f) ** 2 + a * a * c * c * s2 * math.sin(f) ** 2 + a * a * b * b * u * u
+        )
 
     from scipy.integrate import dblquad
 

@@ -96,7 +96,9 @@ kinds = st.sampled_from(["good", "off", "nearly", "nan", "inf"])
 
 
 @settings(max_examples=80, deadline=None)
-@given(seed=seeds, k=st.integers(0, len(MANIFOLDS) - 1), n=st.integers(1, 5), form=forms, kind=kinds, single=st.booleans())
+@given(
+    seed=seeds, k=st.integers(0, len(MANIFOLDS) - 1), n=st.integers(1, 5), form=forms, kind=kinds, single=st.booleans()
+)
 def test_check_point_accepts_and_rejects_what_the_plain_check_does(seed, k, n, form, kind, single):
     M = MANIFOLDS[k]
     x = spoiled(M, np.random.default_rng(seed), n, kind)
@@ -111,8 +113,14 @@ def test_check_point_accepts_and_rejects_what_the_plain_check_does(seed, k, n, f
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=seeds, k=st.integers(1, len(MANIFOLDS) - 1), n=st.integers(1, 4), scale=st.sampled_from([1e-9, 1e-7, 1e-3]),
-       length=st.sampled_from([1e-3, 1.0, 1e4]), single=st.booleans())
+@given(
+    seed=seeds,
+    k=st.integers(1, len(MANIFOLDS) - 1),
+    n=st.integers(1, 4),
+    scale=st.sampled_from([1e-9, 1e-7, 1e-3]),
+    length=st.sampled_from([1e-3, 1.0, 1e4]),
+    single=st.booleans(),
+)
 def test_check_tangent_accepts_and_rejects_what_the_plain_check_does(seed, k, n, scale, length, single):
     """Vectors with a normal part of ``scale`` (absolute) and a tangent part of ``length``:
     the test is relative to ``max(1, |w|)``, so long vectors may carry more."""
@@ -168,7 +176,9 @@ def test_a_single_point_is_checked_like_a_batch_of_one(M):
                 with pytest.raises(ValueError):
                     fn(*args)
     np.testing.assert_allclose([M._distance_off(p) for p in x], M._distance_off(x), rtol=0, atol=1e-15)
-    np.testing.assert_allclose([M._normal_component(p, q) for p, q in zip(x, w)], M._normal_component(x, w), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        [M._normal_component(p, q) for p, q in zip(x, w)], M._normal_component(x, w), rtol=0, atol=1e-15
+    )
 
 
 def test_shape_errors_keep_their_messages():

@@ -213,7 +213,9 @@ def test_long_geodesics_stay_accurate(axes):
     x, v, w = np.vstack([x, x10]), np.vstack([v, v10]), np.vstack([w, w10])
     y_ref, wy_ref = ref.ode_exp_transport(axes, x, v, w)
     for i in range(len(x)):
-        np.testing.assert_allclose(M.exp(x[i], v[i]), y_ref[i], rtol=0, atol=tol(axes, v[i]), err_msg=f"|v|={np.linalg.norm(v[i])}")
+        np.testing.assert_allclose(
+            M.exp(x[i], v[i]), y_ref[i], rtol=0, atol=tol(axes, v[i]), err_msg=f"|v|={np.linalg.norm(v[i])}"
+        )
         np.testing.assert_allclose(M.transport_along(x[i], v[i], w[i]), wy_ref[i], rtol=0, atol=2 * tol(axes, v[i]))
 
 
@@ -295,7 +297,9 @@ def test_transport_is_an_isometry_and_its_inverse_goes_back(seed, frac, k):
     assert abs(ref.unit_normal(axes, y) @ tw) < 1e-10 * np.linalg.norm(w)
     np.testing.assert_allclose(M.transport(y, x, tw), w, rtol=0, atol=2e-10 * np.linalg.norm(w))
     # transport_along the geodesic's own velocity gives its end velocity.
-    np.testing.assert_allclose(M.transport_along(x, v, v), ref.ode_geodesic(axes, x, v)["velocity"], rtol=0, atol=2 * tol(axes))
+    np.testing.assert_allclose(
+        M.transport_along(x, v, v), ref.ode_geodesic(axes, x, v)["velocity"], rtol=0, atol=2 * tol(axes)
+    )
 
 
 @pytest.mark.parametrize("axes", [(3.0, 2.0, 1.0), (1.0, 3.0, 2.0)], ids=shape_id)
@@ -349,7 +353,9 @@ def test_poles_and_axis_points(axes):
         np.testing.assert_allclose(M.transport_along(p, v, w), wq, rtol=0, atol=2 * tol(axes), err_msg=f"from {p}")
         np.testing.assert_allclose(M.log(p, q), v, rtol=0, atol=tol(axes), err_msg=f"from {p}")
         back = M.log(q, p)
-        np.testing.assert_allclose(ref.ode_exp(axes, q, back), np.broadcast_to(p, q.shape), rtol=0, atol=tol(axes), err_msg=f"to {p}")
+        np.testing.assert_allclose(
+            ref.ode_exp(axes, q, back), np.broadcast_to(p, q.shape), rtol=0, atol=tol(axes), err_msg=f"to {p}"
+        )
         np.testing.assert_allclose(np.linalg.norm(back, axis=-1), np.linalg.norm(v, axis=-1), rtol=0, atol=tol(axes))
 
 
@@ -376,7 +382,9 @@ def test_principal_ellipses_are_geodesics(axes, i, j, k):
         want[n, i], want[n, j] = ref.ellipse_arc_point(axes[i], axes[j], si)
     v = s[:, None] * e_j
     np.testing.assert_allclose(M.exp(start, v), want, rtol=0, atol=tol(axes, v))
-    np.testing.assert_allclose(M.transport_along(start, v, e_k), np.broadcast_to(e_k, want.shape), rtol=0, atol=2 * tol(axes, v))
+    np.testing.assert_allclose(
+        M.transport_along(start, v, e_k), np.broadcast_to(e_k, want.shape), rtol=0, atol=2 * tol(axes, v)
+    )
     # Log along the ellipse, from points on it (not only axis points).
     short = s < lr
     mid = np.zeros(3)
@@ -517,12 +525,16 @@ def test_tiny_vectors(axes, length):
     y = M.exp(x, v)
     # Exp_x(v) = x + v + O(K |v|^2).
     np.testing.assert_allclose(y, x + v, rtol=0, atol=1e-15 * size(axes) + 10 * length**2 / size(axes))
-    np.testing.assert_allclose(M.transport_along(x, v, w), w, rtol=0, atol=1e-14 * size(axes) + 10 * length / size(axes))
+    np.testing.assert_allclose(
+        M.transport_along(x, v, w), w, rtol=0, atol=1e-14 * size(axes) + 10 * length / size(axes)
+    )
     lg = M.log(x, y)
     assert np.all(np.isfinite(lg))
     # y - x carries round-off of order eps |x|: Log can be no better than that.
     np.testing.assert_allclose(lg, v, rtol=0, atol=2e-15 * size(axes) + 10 * length**2 / size(axes))
-    np.testing.assert_allclose(M.dist(x, y), np.linalg.norm(v, axis=-1), rtol=0, atol=2e-15 * size(axes) + 10 * length**2)
+    np.testing.assert_allclose(
+        M.dist(x, y), np.linalg.norm(v, axis=-1), rtol=0, atol=2e-15 * size(axes) + 10 * length**2
+    )
 
 
 @pytest.mark.parametrize("axes", [(3.0, 2.0, 1.0), OBLATE, (1.0, 3.0, 2.0)], ids=shape_id)
@@ -569,7 +581,9 @@ def test_broadcasting_equals_elementwise_calls(axes):
     rng = np.random.default_rng(24)
     lr = ref.log_radius(axes)
     x0 = ref.random_points(axes, 1, rng)[0]
-    near = lambda p, n: M.exp(p, ref.random_tangents(axes, np.broadcast_to(p, (n, 3)).copy(), rng.uniform(0, 0.9 * lr, n), rng))  # noqa: E731
+    near = lambda p, n: M.exp(
+        p, ref.random_tangents(axes, np.broadcast_to(p, (n, 3)).copy(), rng.uniform(0, 0.9 * lr, n), rng)
+    )
     atol = 1e-12 * size(axes)
     # One base point against many points, many against one, many against many.
     ys = near(x0, 5)
@@ -748,7 +762,12 @@ def _band_counts(axes, pts, u_edges, phi_edges):
 def _chi2(axes, pts):
     u_edges = np.linspace(-1, 1, 5)
     phi_edges = np.linspace(0, 2 * math.pi, 9)
-    probs = np.array([[ref.area_cell(axes, (u0, u1), (f0, f1)) for f0, f1 in zip(phi_edges[:-1], phi_edges[1:])] for u0, u1 in zip(u_edges[:-1], u_edges[1:])]).ravel()
+    probs = np.array(
+        [
+            [ref.area_cell(axes, (u0, u1), (f0, f1)) for f0, f1 in zip(phi_edges[:-1], phi_edges[1:])]
+            for u0, u1 in zip(u_edges[:-1], u_edges[1:])
+        ]
+    ).ravel()
     probs /= ref.surface_area(axes)
     assert probs.sum() == pytest.approx(1.0, rel=1e-9)
     counts = _band_counts(axes, pts, u_edges, phi_edges)
@@ -895,7 +914,9 @@ def test_bad_points_and_vectors_are_rejected():
         M.inner(x, n, w)
 
 
-@pytest.mark.parametrize("bad", [np.float64(1.0), np.ones(2), np.ones((4, 2)), np.ones((3, 4))], ids=["scalar", "2", "4x2", "3x4"])
+@pytest.mark.parametrize(
+    "bad", [np.float64(1.0), np.ones(2), np.ones((4, 2)), np.ones((3, 4))], ids=["scalar", "2", "4x2", "3x4"]
+)
 def test_wrong_shapes_are_rejected(bad):
     axes = (3.0, 2.0, 1.0)
     M = manifold(axes)

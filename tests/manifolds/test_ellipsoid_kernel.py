@@ -211,14 +211,19 @@ def test_log_status_codes():
         ([0.0, 0.0, 1.0], [0.0, 0.0, -1.0], r"y - x \(chord 2\) is normal to the surface at x"),
         # (0, 2 sin t, cos t) and its mirror through the xy-plane, t = 0.1: chord 2 cos t = 1.99
         # < 2.09, and x / axes, y / axes are pi - 2t apart, so the distance is at least 2.94.
-        ([0.0, 2 * math.sin(0.1), math.cos(0.1)], [0.0, 2 * math.sin(0.1), -math.cos(0.1)],
-         r"the distance is at least 2\.94\d* \(a lower bound from the inscribed sphere\)"),
+        (
+            [0.0, 2 * math.sin(0.1), math.cos(0.1)],
+            [0.0, 2 * math.sin(0.1), -math.cos(0.1)],
+            r"the distance is at least 2\.94\d* \(a lower bound from the inscribed sphere\)",
+        ),
     ],
 )
 def test_log_errors_say_why_and_where(x, y, reason):
     M = Ellipsoid(3.0, 2.0, 1.0)
     ok = np.array([3.0, 0.0, 0.0])
-    with pytest.raises(LogUnavailableError, match=r"^y: no exact log on Ellipsoid\(a=3, b=2, c=1\) at index \(1,\): " + reason):
+    with pytest.raises(
+        LogUnavailableError, match=r"^y: no exact log on Ellipsoid\(a=3, b=2, c=1\) at index \(1,\): " + reason
+    ):
         M.log(np.stack([ok, x]), np.stack([ok, y]))
     with pytest.raises(LogUnavailableError, match=r"at index \(\): " + reason):
         M.log(x, y)
@@ -248,7 +253,10 @@ def test_newton_converges_in_a_few_iterations_inside_the_radius(axes):
 
 @pytest.mark.parametrize(
     "axes, rel",
-    [pytest.param(a, r, id=shape_id(a)) for a, r in [((1.0, 1.0, 0.99), 1e-12), ((1.0, 1.0, 0.7), 1e-5), ((1.0, 1.0, 1.3), 1e-5)]],
+    [
+        pytest.param(a, r, id=shape_id(a))
+        for a, r in [((1.0, 1.0, 0.99), 1e-12), ((1.0, 1.0, 0.7), 1e-5), ((1.0, 1.0, 1.3), 1e-5)]
+    ],
 )
 def test_the_far_test_uses_a_true_lower_bound_of_the_distance(axes, rel):
     """Against Karney's distances: chord <= bound <= dist, and LOG_FAR only beyond log_radius.

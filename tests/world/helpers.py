@@ -10,8 +10,8 @@ import numpy as np
 from agent.agent import AgentCore
 from rd2oc_swarm.runs.runlog import JournalWriter
 from rd2oc_swarm.scenario import Scenario, named_scenario
-from rd2oc_swarm.wire import protocol
-from world.core import Control, TickResult, WorldCore
+from rd2oc_swarm.wire import messages
+from world.core import NOTHING_HEARD, Control, Inbox, TickResult, WorldCore
 from world.recorder import end_record, header_record, tick_record
 
 SWARM = "unit"
@@ -22,30 +22,46 @@ def small(name: str, agents: int = 4, samples: int = 100, steps: int = 30, seed:
     return named_scenario(name).with_overrides(agents=agents, samples=samples, steps=steps, seed=seed)
 
 
-def setup_for(core: WorldCore, i: int) -> protocol.SetupMsg:
+def setup_for(core: WorldCore, i: int) -> messages.SetupMsg:
     """What the world answers agent ``i``'s setup query, through the codec."""
     b = core.place(i)
-    msg = protocol.SetupMsg(swarm=SWARM, id=i, scenario=core.scenario.source, samples=core.samples,
-                            beta0=core.beta0, alpha=b.alpha, capacity=b.capacity, tick=core.tick)
-    return protocol.decode_setup(protocol.encode_setup(msg), SWARM, i)
+    msg = messages.setup_message(
+        SWARM, i, core.scenario.source, core.samples, core.beta0, b.alpha, b.capacity, core.tick
+    )
+    return messages.decode_setup(messages.encode(msg), SWARM, i)
 
 
-def state_payload(core: WorldCore, i: int, inbox: list, final: bool) -> bytes:
+def state_payload(core: WorldCore, i: int, inbox: Inbox = NOTHING_HEARD, final: bool = False) -> bytes:
+    """The state the world sends agent ``i`` at its current tick, with ``inbox`` (as ``World`` encodes it)."""
     b = core.bodies[i]
-    return protocol.encode_state(protocol.StateMsg(swarm=SWARM, id=i, tick=core.tick, t=core.tick * core.dt,
-                                                   x=b.x, v=b.v, inbox=tuple(inbox), final=final))
+    return messages.encode_state(
+        SWARM, i, core.tick, core.tick * core.dt, b.x, b.v, final, inbox.heard, inbox.since, inbox.delta
+    )
+
+
+def decode_reply(core: WorldCore, i: int, payload: bytes) -> messages.Control:
+    """An (unsigned) control of agent ``i``, decoded and validated as the world does."""
+    return messages.decode_control(payload, SWARM, i, core.n, int(core.samples.shape[0]))
+
+
+def world_control(c: messages.Control) -> Control:
+    """What the world applies for a decoded control (``World._handle_control``)."""
+    return Control(np.array(c.u), c.delta, c.wire, c.held)
 
 
 def drive(
     scenario: Scenario,
     answer: Callable[[int, int], bool] | None = None,
     journal_dir: Path | None = None,
+    seen: Callable[[int, dict[int, Inbox], dict[int, messages.Control]], None] | None = None,
 ) -> tuple[WorldCore, list[TickResult], dict[int, AgentCore]]:
     """Run a whole lockstep run in process: world core, one AgentCore per agent.
 
     ``answer(k, i)`` decides whether agent ``i``'s control reaches the world
     at tick ``k`` (default: always). With ``journal_dir`` the journal is
-    written there as the world process writes it.
+    written there as the world process writes it. ``seen(k, inboxes,
+    controls)`` is called each tick with the inboxes sent and the controls
+    that reached the world (decoded), before the world steps.
     """
     core = WorldCore(scenario)
     agents = {}
@@ -58,14 +74,16 @@ def drive(
         final = k == scenario.steps
         ids = core.active_ids()
         inboxes = {i: core.take_inbox(i) for i in ids}
-        controls = {}
+        decoded = {}
         for i in ids:
-            reply, _ = agents[i].handle([state_payload(core, i, inboxes[i], final)])
+            reply, was_final = agents[i].handle(state_payload(core, i, inboxes[i], final))
+            assert reply is not None and was_final == final, agents[i].last_error
             if answer is not None and not answer(k, i):
                 continue
-            c = protocol.decode_control(protocol.encode_control(reply), SWARM, i, core.n, n_samples=core.samples.shape[0])
-            controls[i] = Control(np.array(c.u), c.delta)
-        result = core.step(ids, inboxes, controls, final=final)
+            decoded[i] = decode_reply(core, i, reply)
+        if seen is not None:
+            seen(k, inboxes, decoded)
+        result = core.step(ids, inboxes, {i: world_control(c) for i, c in decoded.items()}, final=final)
         results.append(result)
         if journal is not None:
             journal.append(tick_record(core, result, [], wall=0.01 * k))

@@ -7,37 +7,89 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rd2oc_swarm import sim
 from rd2oc_swarm.control.rd2oc import update
-from rd2oc_swarm.coverage.ledger import LedgerDelta
+from rd2oc_swarm.coverage.delta import AGENT, Delta, Versions, join, least_versions
+from rd2oc_swarm.coverage.ledger import Ledger
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import parse_scenario
-from rd2oc_swarm.sim import run
-from world.core import Control, WorldCore
+from rd2oc_swarm.wire import messages
+from world.core import Body, Control, WorldCore, mirror_own_row
 
-from .helpers import drive, small
+from .helpers import SWARM, drive, small, state_payload
+
+
+def _same_delta(got: Delta, want: Delta) -> None:
+    for f in ("parts", "indices", "values", "stamps"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f)
 
 
 @pytest.mark.parametrize("name", ["sphere", "flat", "paper"])
-def test_core_with_agent_cores_reproduces_simulate(name):
+def test_core_with_agent_cores_reproduces_simulate_bit_for_bit(name, monkeypatch):
+    """Lockstep, every agent answering: the world relays each delta to the agents in range with the least
+    of their reports, so positions, controls, coverage and every agent's ledger are sim.run's exactly."""
     sc = small(name, agents=4, samples=100, steps=30, seed=1)
-    ref = run(sc)
-    core, results, agents = drive(sc)
-    positions = np.stack([r.x for r in results])
-    velocities = np.stack([r.v for r in results])
-    controls = np.stack([r.u for r in results[:-1]])
-    np.testing.assert_allclose(positions, ref.positions, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(velocities, ref.velocities, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(controls, ref.controls, rtol=0, atol=1e-9)
-    np.testing.assert_allclose([r.coverage for r in results], ref.coverage, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(core.team_belief, ref.final_weights, rtol=0, atol=1e-12)
+    made = []
+    real = sim.make_controllers
+    monkeypatch.setattr(sim, "make_controllers", lambda *a: made.append(real(*a)) or made[-1])
+    ref = sim.run(sc)
+    (ctls,) = made
+    relayed = []
+    core, results, agents = drive(
+        sc, seen=lambda k, inboxes, _: relayed.append(sum(len(b.heard) for b in inboxes.values()))
+    )
+    assert ref.positions.shape[0] == sc.steps + 1  # nobody was done early: every tick compared
+    np.testing.assert_array_equal(np.stack([r.x for r in results]), ref.positions)
+    np.testing.assert_array_equal(np.stack([r.v for r in results]), ref.velocities)
+    np.testing.assert_array_equal(np.stack([r.u for r in results[:-1]]), ref.controls)
+    np.testing.assert_array_equal([r.coverage for r in results], ref.coverage)
+    np.testing.assert_array_equal(core.team_belief, ref.final_weights)
+    np.testing.assert_array_equal([r.delta_entries for r in results[:-1]], ref.delta_entries)
     assert all(not r.missed for r in results)
-    for i, a in agents.items():  # the world's mirror holds each agent's own row exactly
+    assert sum(relayed) > 0  # the agents did hear each other: the relay was exercised
+    for i, a in agents.items():
+        # the world's mirror holds each agent's own row exactly ...
         np.testing.assert_array_equal(core.bodies[i].consumed, a.controller.ledger.consumed(i))
+        # ... and each agent's ledger is its simulated twin's: the same entries heard, the same versions
+        np.testing.assert_array_equal(a.controller.belief, ctls[i].belief)
+        assert a.controller.ledger.versions() == ctls[i].ledger.versions()
+        assert a.controller.steps == ctls[i].steps
+    assert any(len(a.controller.ledger.known_agents) > 1 for a in agents.values())
 
 
-def test_a_missing_control_is_zero_acceleration_and_a_miss():
+def test_each_inbox_is_the_senders_deltas_joined_as_received_with_the_least_of_their_reports():
+    sc = small("paper", agents=5, samples=80, steps=8, seed=4)
+    ticks = []
+    core, results, _ = drive(sc, seen=lambda k, inboxes, controls: ticks.append((inboxes, controls)))
+    checked = 0
+    for k in range(1, len(ticks)):
+        inboxes, _ = ticks[k]
+        _, sent = ticks[k - 1]
+        pairs = {tuple(p) for p in results[k - 1].heard.tolist()}
+        for i, inbox in inboxes.items():
+            expect = sorted(j for j in sent if j != i and (min(i, j), max(i, j)) in pairs)
+            assert inbox.heard == expect
+            if not expect:
+                assert inbox.since is None and inbox.delta == messages.EMPTY_DELTA
+                continue
+            checked += 1
+            for f in ("parts", "idx", "val", "stamp"):  # the bytes as they arrived, joined in sender order
+                assert getattr(inbox.delta, f) == b"".join(getattr(sent[j].wire, f) for j in expect)
+            least = least_versions([sent[j].held for j in expect])
+            assert inbox.since.as_dict() == least.as_dict()
+            # what the agent decodes is the join of the senders' deltas
+            st = messages.decode_state(state_payload(core, i, inbox), SWARM, i, core.n, core.samples.shape[0])
+            _same_delta(st.inbox, join([sent[j].delta for j in expect]))
+            assert st.since.as_dict() == least.as_dict() and st.heard.tolist() == expect
+    assert checked > 0
+
+
+def test_a_missing_control_is_zero_acceleration_a_miss_and_nothing_relayed():
     sc = small("sphere", agents=3, steps=6)
-    core, results, _ = drive(sc, answer=lambda k, i: not (k == 3 and i == 1))
+    ticks = []
+    core, results, _ = drive(
+        sc, answer=lambda k, i: not (k == 3 and i == 1), seen=lambda k, inboxes, controls: ticks.append(inboxes)
+    )
     r3 = results[3]
     assert r3.missed == [1]
     assert core.bodies[1].misses == 1
@@ -46,10 +98,14 @@ def test_a_missing_control_is_zero_acceleration_and_a_miss():
     x, v = update(core.manifold, r3.x[a], r3.v[a], np.zeros(3), sc.dt)
     np.testing.assert_allclose(results[4].x[results[4].ids.index(1)], x, atol=1e-12)
     np.testing.assert_allclose(results[4].v[results[4].ids.index(1)], v, atol=1e-12)
+    assert any(1 in inbox.heard for inbox in ticks[3].values())  # heard before ...
+    assert all(1 not in inbox.heard for inbox in ticks[4].values())  # ... but no delta of tick 3 to relay
 
 
-def _empty_controls(core, ids):
-    return {i: Control(np.zeros(core.n), LedgerDelta(core.samples.shape[0], {})) for i in ids}
+def _controls(core, ids, held=None):
+    """Empty deltas (relayed as they are) and, per agent, the report ``held(i)``."""
+    held = held or (lambda i: Versions.of({}))
+    return {i: Control(np.zeros(core.n), Delta.empty(), messages.EMPTY_DELTA, held(i)) for i in ids}
 
 
 def test_an_agent_that_left_is_neither_moved_nor_routed():
@@ -59,11 +115,13 @@ def test_an_agent_that_left_is_neither_moved_nor_routed():
         b.v = np.array([1.0, 0.0])
     ids = core.active_ids()
     before = core.bodies[2].x.copy()
-    r = core.step(ids, {}, _empty_controls(core, [0, 1]), left={2})
+    r = core.step(ids, {}, _controls(core, [0, 1]), left={2})
     assert r.left == [2] and r.missed == []
     np.testing.assert_array_equal(core.bodies[2].x, before)
     assert core.bodies[0].x[0] > r.x[0][0]  # the others coast on
-    assert all(s != 2 for i in (0, 1) for s, _ in core.bodies[i].inbox)
+    assert core.bodies[0].inbox.heard == [1] and core.bodies[1].inbox.heard == [0]  # close together, they hear
+    assert 2 not in core.bodies[0].inbox.heard + core.bodies[1].inbox.heard
+    assert core.take_inbox(2).heard == []
     assert 2 not in r.heard
 
 
@@ -78,14 +136,35 @@ def test_deltas_reach_exactly_the_agents_within_range(seed, comm_range):
         b.set_up = b.alive = True
         b.x = core.manifold.project(rng.standard_normal(3))
     ids = core.active_ids()
-    r = core.step(ids, {}, _empty_controls(core, ids))
+    reports = {i: Versions.of({j: int(rng.integers(0, 4)) for j in range(6)}) for i in ids}
+    r = core.step(ids, {}, _controls(core, ids, reports.__getitem__))
     for i in ids:
-        heard = {s for s, _ in core.bodies[i].inbox}
-        expect = {j for j in ids if j != i and float(core.manifold.dist(r.x[i], r.x[j])) <= comm_range}
-        assert heard == expect
-        assert [s for s, _ in core.bodies[i].inbox] == sorted(heard)
+        inbox = core.take_inbox(i)
+        expect = [j for j in ids if j != i and float(core.manifold.dist(r.x[i], r.x[j])) <= comm_range]
+        assert inbox.heard == expect  # increasing
+        if expect:
+            assert inbox.since.as_dict() == least_versions([reports[j] for j in expect]).as_dict()
+        else:
+            assert inbox.since is None
+        assert core.take_inbox(i).heard == []  # taken: emptied
+        core.bodies[i].inbox = inbox
     pairs = {tuple(p) for p in r.heard.tolist()}
-    assert pairs == {(i, j) for i in ids for j in ids if i < j and j in {s for s, _ in core.bodies[i].inbox}}
+    assert pairs == {(i, j) for i in ids for j in ids if i < j and j in core.bodies[i].inbox.heard}
+
+
+def test_a_control_not_to_relay_feeds_the_mirror_only():
+    """Realtime's late control: its delta goes into the world's mirror, not to the neighbours."""
+    core = WorldCore(small("flat", agents=2, samples=20, steps=5))
+    for b in core.bodies.values():
+        b.set_up = b.alive = True
+    led = Ledger(0, core.beta0)
+    led.record(np.array([3, 5]), np.array([0.01, 0.02]))
+    d = led.delta_for(None)
+    late = Control(np.zeros(core.n), d, messages.wire_delta(d), led.held(), relay=False)
+    r = core.step([0, 1], {}, {0: late, **_controls(core, [1])})
+    np.testing.assert_array_equal(core.bodies[0].consumed, led.consumed(0))
+    assert r.coverage > 0
+    assert core.bodies[1].inbox.heard == [] and core.bodies[0].inbox.heard == [1]
 
 
 def test_late_agents_start_on_the_manifold_deterministically():
@@ -120,40 +199,11 @@ def test_place_refuses_a_point_of_the_wrong_dimension():
         core.place(5, at=np.array([1.0, 0.0]))
 
 
-@pytest.mark.parametrize("name", ["sphere", "paper"])
-def test_a_relayed_delta_flattened_once_encodes_as_a_fresh_one(name):
-    """The world relays one delta to many receivers; the arrays kept on it after the first encoding
-    give the bytes a fresh copy of the delta gives."""
-    from rd2oc_swarm.wire import protocol
-    from rd2oc_swarm.wire.protocol import InboxEntry
-
-    sc = small(name, agents=5, samples=60, steps=6, seed=3)
-    core, _, agents = drive(sc)
-    deltas = {j: a.controller.ledger.delta() for j, a in agents.items()}
-    assert all(d.n_entries for d in deltas.values())
-
-    def encoded(i, b, entries, final):
-        return protocol.encode_state(protocol.StateMsg(swarm="unit", id=i, tick=7, t=0.7, x=b.x, v=b.v,
-                                                       inbox=tuple(entries), final=final))
-
-    for i, b in core.bodies.items():
-        inbox = [InboxEntry(j, d) for j, d in sorted(deltas.items()) if j != i]
-        for final in (False, True):
-            for entries in (inbox, inbox[:1], []):
-                fresh = [InboxEntry(e.sender, LedgerDelta(e.delta.n_samples, e.delta.agents, e.delta.origin,
-                                                          e.delta.held)) for e in entries]
-                assert encoded(i, b, entries, final) == encoded(i, b, fresh, final)
-                assert encoded(i, b, entries, final) == encoded(i, b, fresh, final)  # from the cache
-
-
 @settings(max_examples=60, deadline=None)
 @given(st.data())
 def test_the_mirror_of_an_own_row_is_the_agents_row_whatever_order_the_deltas_arrive_in(data):
     """Body.consumed ends as the agent's own row, as a Ledger merging the same deltas would,
     with the deltas in any order (late ones) and some relayed rows of others mixed in."""
-    from rd2oc_swarm.coverage.ledger import Ledger
-    from world.core import Body, mirror_own_row
-
     n = 12
     beta0 = np.full(n, 1.0)
     me, other = Ledger(0, beta0), Ledger(1, beta0)
@@ -165,7 +215,7 @@ def test_the_mirror_of_an_own_row_is_the_agents_row_whatever_order_the_deltas_ar
             led.record(np.array(idx), np.full(len(idx), 0.01))
         me.merge(other.delta(), check=False)  # the agent hears its neighbour: its deltas relay that row too
         deltas.append(me.delta(before))  # what changed in this step, both rows
-        assert set(deltas[-1].agents) == {0, 1}
+        assert deltas[-1].parts[:, AGENT].tolist() == [0, 1]
     order = data.draw(st.permutations(range(len(deltas))), label="order")
     body = Body(0, np.zeros(3), np.zeros(3), 0.1, 5, np.zeros(n))
     reference = Ledger(7, beta0)

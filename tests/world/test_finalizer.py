@@ -90,7 +90,8 @@ def test_the_finalizer_yields_to_everything_in_a_session_of_its_own(tmp_path):
 
         def settled() -> bool:  # nice 19 is set first, then the session's (where there is autogroup)
             return os.getpriority(os.PRIO_PROCESS, fin.pid) == 19 and (
-                not autogroup.exists() or autogroup.read_text().split()[-1] == "19")
+                not autogroup.exists() or autogroup.read_text().split()[-1] == "19"
+            )
 
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline and not settled():
