@@ -2,7 +2,7 @@
 
 Writing ``metrics.json``, ``trajectory.npz`` and ``trajectories.png``
 (:func:`rd2oc_swarm.runs.runlog.finalize`) needs POT, matplotlib and the metrics
-code, about 1.4 s of imports here. The world forks a :class:`Finalizer`
+code, which take a while to import. The world forks a :class:`Finalizer`
 before it opens its zenoh session (a fork of a process that holds a session
 hangs); the child lowers its priority to nice 19,
 imports all that while the ticks run (on CPU the world and the agents leave
@@ -20,9 +20,8 @@ finishing), and dies with the world (its lifeline:
 :func:`~rd2oc_swarm.runtime.processes.die_with_parent`). It never touches
 zenoh.
 
-Measured (``docs/benchmarks.md``): with the head start and the prefetch a
-16-agent, 200-tick lockstep launch ends about a second sooner after its last
-tick, which is what keeps its wall time within 1.5x of ``simulate``'s.
+Why it exists, with the figures: ``docs/benchmarks.md`` (a lockstep launch
+ends about a second sooner after its last tick).
 """
 
 from __future__ import annotations

@@ -10,9 +10,10 @@ from .._arrays import check_positive_int, check_positive_real, check_shape
 from ..coverage.delta import Delta, Versions
 from ..coverage.ledger import Ledger
 from ..manifolds.base import Manifold
+from .bounds import _ChordBounds, _DistanceCache
 from .lqr import cached_solution
 from .rd2oc import StageAResult, _brake, _stage_a
-from .selection import MASS_RTOL, _check_one_point, _check_samples, _ChordBounds, _DistanceCache, _select
+from .selection import MASS_RTOL, _check_one_point, _check_samples, _select
 
 
 class AgentController:

@@ -52,18 +52,13 @@ import numpy as np
 from .._arrays import check_positive_real, check_shape
 from ..errors import ConfigError
 from ..manifolds.base import Manifold
+from .bounds import _D2, _EMPTY_I, _ETAS, _FAR, _ROW, _ChordBounds
 from .lqr import LQRSolution
 from .selection import (
-    _D2,
     _EMPTY_B,
     _EMPTY_F,
-    _EMPTY_I,
-    _ETAS,
     _FALSE_1,
-    _FAR,
-    _ROW,
     _check_one_point,
-    _ChordBounds,
     _inputs,
     _select,
     _selection,

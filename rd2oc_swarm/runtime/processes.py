@@ -37,10 +37,8 @@ def quiet_gc() -> None:
     Everything built during start-up (modules, the scenario, the samples,
     zenoh's objects) is collected once and then frozen out of the
     collector's generations (:func:`gc.freeze`), so a collection during the
-    ticks walks only what the ticks made. Without it, collections of the
-    oldest generation in the middle of a run took tens of milliseconds here
-    (measured with ``gc.callbacks``) in processes that must answer within a
-    tick.
+    ticks walks only what the ticks made, and a process that must answer
+    within a tick is not held up by a collection of the oldest generation.
     """
     import gc
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rd2oc_swarm.control import selection
+from rd2oc_swarm.control import bounds
 from rd2oc_swarm.control.controller import AgentController
 from rd2oc_swarm.control.rd2oc import stage_b, update
 from rd2oc_swarm.control.selection import select_local_mass
@@ -28,7 +28,7 @@ from .helpers import MANIFOLDS, assert_same_selection, make_target, reference_se
 def test_controller_steps_equal_brute_force_along_a_trajectory(name, cache_size, monkeypatch):
     """The controller's cached bounds change the cost only: every step is the exact selection."""
     if cache_size is not None:
-        monkeypatch.setattr(selection._DistanceCache, "CAPACITY", cache_size)
+        monkeypatch.setattr(bounds._DistanceCache, "CAPACITY", cache_size)
     m = MANIFOLDS[name]()
     rng = np.random.default_rng(8)
     target = make_target(m, 120, rng)
@@ -149,12 +149,12 @@ def test_controller_equals_uncached_selections_along_random_moves(walk, toggling
     uncached selection selects on the same belief, also when neighbours' consumption arrives in
     between; and u follows eta_lin = sum pi eta / sum pi exactly."""
     if toggling:  # the carried bounds come on and go off every few calls
-        saved = selection._DistanceCache.HARD, selection._DistanceCache.CALM
-        selection._DistanceCache.HARD, selection._DistanceCache.CALM = 2, 2
+        saved = bounds._DistanceCache.HARD, bounds._DistanceCache.CALM
+        bounds._DistanceCache.HARD, bounds._DistanceCache.CALM = 2, 2
         try:
             _walk(walk)
         finally:
-            selection._DistanceCache.HARD, selection._DistanceCache.CALM = saved
+            bounds._DistanceCache.HARD, bounds._DistanceCache.CALM = saved
     else:
         _walk(walk)
 
@@ -205,7 +205,7 @@ def _walk(walk):
 def test_hard_searches_turn_the_carried_bounds_on_and_off(name, monkeypatch):
     """A large mass budget on a ring of remaining mass makes many exact distances: the bound
     entries come on, the selections stay exact (brute force), and they go off once it is easy."""
-    monkeypatch.setattr(selection._DistanceCache, "CALM", 4)
+    monkeypatch.setattr(bounds._DistanceCache, "CALM", 4)
     m = MANIFOLDS[name]()
     rng = np.random.default_rng(3)
     target = make_target(m, 400, rng)
@@ -228,7 +228,7 @@ def test_hard_searches_turn_the_carried_bounds_on_and_off(name, monkeypatch):
     # Easy searches from here on (a tiny budget at the same point): the entries are dropped.
     easy = AgentController(0, m, target, 1e-6, 0.1, 10, 50.0, 30)
     easy._cache = ctl._cache
-    for _ in range(2 * selection._DistanceCache.CALM):
+    for _ in range(2 * bounds._DistanceCache.CALM):
         easy.consume(x)
         easy.plan(x, np.zeros(3))
     assert not easy._cache.tracking and easy._cache.m == 0
