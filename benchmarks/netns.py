@@ -65,8 +65,9 @@ from rd2oc_swarm.argtypes import non_negative_int, positive_int, seconds
 from rd2oc_swarm.runtime.options import format_ids
 from rd2oc_swarm.runtime.processes import child_env
 
+from .launch_figures import percentiles
 from .namespaces import NetnsError, Star, ip, unavailable_reason
-from .swarm import BenchError, percentiles
+from .swarm import BenchError
 from .watch import StatusWatcher
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,12 +124,12 @@ class SwarmRun:
         self.star = Star(2 if kind == "netns" else 0).open()
         self.launchers: list[_Launcher] = []
         self.watch = StatusWatcher(self.observer, self.swarm, open_wait_s=60.0, timeout=1.0)
-        self._scenario_args = list(scenario_args)
+        self.scenario_args = list(scenario_args)
         self._launch_args = list(launch_args)
 
     # ------------------------------------------------------------ starting
     def _cli(self, *args: str) -> list[str]:
-        return [sys.executable, "-m", "rd2oc_swarm.cli", "launch", "--swarm", self.swarm, *self._scenario_args, *args]
+        return [sys.executable, "-m", "rd2oc_swarm.cli", "launch", "--swarm", self.swarm, *self.scenario_args, *args]
 
     def start(self) -> float:
         """Start the launchers (all at once); the monotonic time just before the first."""
@@ -370,7 +371,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _scenario_args(args: argparse.Namespace, agents: int, steps: int) -> list[str]:
+def scenario_args(args: argparse.Namespace, agents: int, steps: int) -> list[str]:
     out = ["--scenario", args.scenario, "--agents", str(agents), "--steps", str(steps), "--seed", str(args.seed)]
     if args.samples is not None:
         out += ["--samples", str(args.samples)]
@@ -408,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             plan: list[tuple[str, float | None]] = [(k, None) for k in ARMS]
             if args.delay_ms is not None:
                 plan.append(("netns", args.delay_ms))
-            ticks_args = _scenario_args(args, args.agents, args.steps)
+            ticks_args = scenario_args(args, args.agents, args.steps)
             for n, (kind, delay) in enumerate(plan):
                 try:
                     result["ticks"].append(
@@ -423,7 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 pos = r.pop("positions")
                 r["max_abs_dx_vs_loopback"] = float(np.abs(pos - ref).max()) if pos.shape == ref.shape else float("nan")
             if not args.no_startup:
-                start_args = _scenario_args(args, args.startup_agents, 100000)
+                start_args = scenario_args(args, args.startup_agents, 100000)
                 for kind in ("loopback", "netns"):
                     result["startup"].append(startup_run(kind, base / f"startup-{kind}", start_args, args.startup_agents,
                                                          args.timeout))  # fmt: skip

@@ -37,15 +37,14 @@ import numpy as np
 from rd2oc_swarm.runs.runlog import JournalFollower
 from rd2oc_swarm.runtime.processes import pid_runs
 
+from .launch_figures import miss_figures, percentiles
 from .swarm import (
     BenchError,
-    _pid_words,
-    _scenario_args,
     launch_problem,
-    miss_figures,
-    percentiles,
+    pid_words,
     run_folders,
     run_launch,
+    scenario_args,
 )
 
 #: Ticks after the last SIGCONT still counted as the stall's (the tick in flight, and the next one's catch-up).
@@ -98,7 +97,7 @@ def freeze_swarm(
     BenchError
         If the run ends or the deadline passes before tick ``at``.
     """
-    words = _pid_words(pids)  # a pid is signalled only while it still runs what the run folder says
+    words = pid_words(pids)  # a pid is signalled only while it still runs what the run folder says
     world = int(pids["world"])
     counter = TickCounter(run_dir)
     stopped: list[float] = []
@@ -156,7 +155,7 @@ def stall_figures(run: dict[str, Any], first: int, last: int) -> dict[str, Any]:
 
 def stall_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
     """One realtime launch, frozen as ``args`` says."""
-    sc = _scenario_args(args.scenario, args.agents, args.steps, args.seed, args.samples)
+    sc = scenario_args(args.scenario, args.agents, args.steps, args.seed, args.samples)
     extra: list[str] = []
 
     def during(pids: dict[str, Any], run_dir: Path, deadline: float) -> dict[str, Any]:

@@ -15,7 +15,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from benchmarks.swarm import format_table, main, percentiles
+from benchmarks.launch_figures import format_table, percentiles
+from benchmarks.swarm import main
 from rd2oc_swarm.runtime.processes import pid_runs
 from rd2oc_swarm.scenario import named_scenario
 

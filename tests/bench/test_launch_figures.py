@@ -1,4 +1,4 @@
-"""Figures of ``bench swarm`` computed from a run's arrays (no processes)."""
+"""The figures of `python -m benchmarks.swarm` computed from a run's arrays (no processes)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from benchmarks.swarm import (
-    MISSED_TICKS,
-    format_table,
-    machine_cpu,
-    median_run,
-    miss_figures,
-)
+from benchmarks.launch_figures import MISSED_TICKS, format_table, median_run, miss_figures
+from benchmarks.procstat import machine_cpu
 
 
 def _run(misses: np.ndarray) -> dict:
