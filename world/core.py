@@ -70,7 +70,7 @@ from rd2oc_swarm.sim import (
     initial_states,
     neighbours,
 )
-from rd2oc_swarm.wire.messages import EMPTY_DELTA, WireDelta, join_wire
+from rd2oc_swarm.wire.deltas import EMPTY_DELTA, WireDelta, join_wire
 
 #: Index of the runtime-placement stream in ``default_rng([seed, SPAWN_STREAM, id])``.
 SPAWN_STREAM = 1

@@ -17,7 +17,7 @@ from agent.agent import AgentCore, AgentProcess
 from rd2oc_swarm.coverage.delta import AGENT, COMPLETE, SINCE, Versions
 from rd2oc_swarm.coverage.ledger import Ledger
 from rd2oc_swarm.errors import ConfigError
-from rd2oc_swarm.wire import messages
+from rd2oc_swarm.wire import deltas, messages
 from world.core import Inbox, WorldCore
 
 from ..world.helpers import SWARM, decode_reply, setup_for, small, state_payload
@@ -159,7 +159,7 @@ def test_the_inbox_is_merged_and_the_delta_built_against_the_states_since(world)
     other = _other_ledger(world)
     sent = other.delta_for(None)
     since = Versions.of({0: 1, 1: 1})  # what the senders hold: agent 0's version 1 included
-    inbox = Inbox([1], messages.wire_delta(sent), since)
+    inbox = Inbox([1], deltas.wire_delta(sent), since)
     control, _ = agent.handle(state_payload(_at(world, 2), 0, inbox))
     c = decode_reply(world, 0, control)
     np.testing.assert_array_equal(agent.controller.ledger.consumed(1), other.consumed(1))  # merged

@@ -26,7 +26,7 @@ from rd2oc_swarm.runtime.processes import (
 from rd2oc_swarm.runtime.router import READY_PREFIX
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
-from rd2oc_swarm.wire import bus, keys, messages
+from rd2oc_swarm.wire import bus, deltas, keys, messages
 
 from .harness import Launched, swarm_name, wait_until
 
@@ -39,7 +39,7 @@ def _garbage(swarm: str, agent_id: int) -> list[bytes]:
     f8 = lambda v: np.asarray(v, dtype="<f8").tobytes()
     i8 = lambda v: np.asarray(v, dtype="<i8").tobytes()
     good_state = messages.encode_state(
-        swarm, agent_id, 1, 0.1, np.array([0.0, 0.0, 1.0]), np.zeros(3), False, [], None, messages.EMPTY_DELTA
+        swarm, agent_id, 1, 0.1, np.array([0.0, 0.0, 1.0]), np.zeros(3), False, [], None, deltas.EMPTY_DELTA
     )
     obj = msgpack.unpackb(good_state, raw=False)
     rng = np.random.default_rng(agent_id)

@@ -29,7 +29,7 @@ from rd2oc_swarm.runtime.processes import python_module, spawn, stop_processes
 from rd2oc_swarm.runtime.router import READY_PREFIX
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
-from rd2oc_swarm.wire import auth, bus, keys, messages
+from rd2oc_swarm.wire import auth, bus, deltas, keys, messages
 
 from .harness import Launched, cli_module, swarm_name, wait_until
 
@@ -304,7 +304,7 @@ def test_a_signed_mission_over_tls_ends_and_impersonators_are_rejected_and_count
             imp.put(keys.control_key(sw, 0), messages.encode_signed(plain, "control", sw, 0, key1))  # 1's key
             forged_controls += 2
             state = messages.encode_state(
-                sw, 1, tick + 1, 0.0, np.array([0.0, 0.0, 1.0]), np.zeros(3), False, [], None, messages.EMPTY_DELTA
+                sw, 1, tick + 1, 0.0, np.array([0.0, 0.0, 1.0]), np.zeros(3), False, [], None, deltas.EMPTY_DELTA
             )
             forger.put(keys.state_key(sw, 1), state)  # unsigned
             forger.put(

@@ -27,6 +27,7 @@ from rd2oc_swarm.coverage import delta as L
 from rd2oc_swarm.coverage.delta import MAX_VERSION, Delta, Versions, check_delta
 from rd2oc_swarm.coverage.ledger import Ledger
 from rd2oc_swarm.errors import ProtocolError
+from rd2oc_swarm.wire import deltas as D
 from rd2oc_swarm.wire import messages as M
 from rd2oc_swarm.wire.keys import MAX_AGENT_ID
 
@@ -195,7 +196,7 @@ def same_versions(a: Versions | None, b: Versions | None) -> bool:
 
 
 def canon_state(s: M.State) -> bytes:
-    return M.encode_state(SWARM, s.id, s.tick, s.t, s.x, s.v, s.final, s.heard, s.since, M.wire_delta(s.inbox))
+    return M.encode_state(SWARM, s.id, s.tick, s.t, s.x, s.v, s.final, s.heard, s.since, D.wire_delta(s.inbox))
 
 
 def check_state(s: M.State) -> None:
@@ -229,7 +230,7 @@ def check_control(c: M.Control) -> None:
         assert_amount(c.known)
     assert_versions(c.held)
     check_delta(c.delta, N_SAMPLES, one_sender=True, where="delta")
-    assert same_delta(M.delta_from_wire(c.wire, N_SAMPLES, True, "wire"), c.delta)
+    assert same_delta(D.delta_from_wire(c.wire, N_SAMPLES, True, "wire"), c.delta)
     assert canon_control(decode_control(canon_control(c))) == canon_control(c)
 
 
@@ -314,7 +315,7 @@ BASE_BETA0 = np.full(N_SAMPLES, 1.0 / N_SAMPLES)
 BASE_SCENARIO = {"name": "demo", "agents": 3, "dt": 0.1, "nested": {"a": [1, 2.5, None, True]}}
 
 STATE = M.encode_state(
-    SWARM, ME, 5, 0.5, BASE_X, BASE_V, True, [3, 5], BASE_SINCE, M.join_wire([M.wire_delta(d) for d in BASE_INBOX])
+    SWARM, ME, 5, 0.5, BASE_X, BASE_V, True, [3, 5], BASE_SINCE, D.join_wire([D.wire_delta(d) for d in BASE_INBOX])
 )
 CONTROL = M.encode_control(SWARM, ME, 5, BASE_U, LED_ME.delta(), LED_ME.held(), True, 4242, rejected=7, known=0.25)
 SETUP = M.encode(M.setup_message(SWARM, ME, BASE_SCENARIO, BASE_SAMPLES, BASE_BETA0, 0.05, 20, 4))
@@ -526,7 +527,7 @@ def test_state_round_trips_exactly(swarm, agent, tick, t, n, final, heard, data)
     since = data.draw(versions) if heard else None
     deltas = [data.draw(sent_deltas())[0] for _ in range(data.draw(st.integers(0, 3)))]
     payload = M.encode_state(
-        swarm, agent, tick, t, x, v, final, heard, since, M.join_wire([M.wire_delta(d) for d in deltas])
+        swarm, agent, tick, t, x, v, final, heard, since, D.join_wire([D.wire_delta(d) for d in deltas])
     )
     for want in (agent, None):
         s = M.decode_state(payload, swarm, want, n, N_SAMPLES)
@@ -535,7 +536,7 @@ def test_state_round_trips_exactly(swarm, agent, tick, t, n, final, heard, data)
         assert s.heard.tolist() == heard and same_versions(s.since, since)
         assert same_delta(s.inbox, L.join(deltas))
         assert (
-            M.encode_state(swarm, s.id, s.tick, s.t, s.x, s.v, s.final, s.heard, s.since, M.wire_delta(s.inbox))
+            M.encode_state(swarm, s.id, s.tick, s.t, s.x, s.v, s.final, s.heard, s.since, D.wire_delta(s.inbox))
             == payload
         )
 
@@ -551,7 +552,7 @@ def test_control_round_trips_exactly(swarm, agent, tick, n, done, pid, rejected,
         assert (c.id, c.tick, c.done, c.pid, c.rejected) == (agent, tick, done, pid, rejected)
         assert (c.known is None) == (known is None) and (known is None or bits(c.known) == bits(known))
         assert c.u.tobytes() == u.tobytes() and same_versions(c.held, held) and same_delta(c.delta, delta)
-        assert c.wire == M.wire_delta(delta)
+        assert c.wire == D.wire_delta(delta)
         assert (
             M.encode_control(swarm, c.id, c.tick, c.u, c.delta, c.held, c.done, c.pid, c.rejected, c.known) == payload
         )
@@ -638,7 +639,7 @@ def test_float64_values_round_trip_bit_exactly() -> None:
     values = np.array(SPECIALS)
     nonneg = np.abs(values)
     n = len(SPECIALS)
-    s = M.decode_state(M.encode_state(SWARM, 1, 0, 5e-324, values, values[::-1], False, [], None, M.EMPTY_DELTA),
+    s = M.decode_state(M.encode_state(SWARM, 1, 0, 5e-324, values, values[::-1], False, [], None, D.EMPTY_DELTA),
                        SWARM, 1, n, 0)  # fmt: skip
     assert s.x.tobytes() == values.tobytes() and s.v.tobytes() == values[::-1].tobytes() and bits(s.t) == bits(5e-324)
     c = M.decode_control(M.encode_control(SWARM, 1, 0, values, L.Delta.empty(), Versions.of({}), False, 0, known=-0.0),
@@ -664,8 +665,8 @@ def test_decoded_arrays_are_read_only() -> None:
 @given(st.lists(sent_deltas(), max_size=4))
 def test_join_wire_decodes_to_the_ledger_join_and_merges_the_same(sent) -> None:
     deltas = [d for d, _ in sent]
-    joined = M.join_wire([M.wire_delta(d) for d in deltas])
-    got = M.delta_from_wire(joined, N_SAMPLES, one_sender=False, name="inbox")
+    joined = D.join_wire([D.wire_delta(d) for d in deltas])
+    got = D.delta_from_wire(joined, N_SAMPLES, one_sender=False, name="inbox")
     want = L.join(deltas)
     assert same_delta(got, want) and got.n_parts == sum(d.n_parts for d in deltas)
     one, each = Ledger(10**9, np.full(N_SAMPLES, 1.0)), Ledger(10**9, np.full(N_SAMPLES, 1.0))
@@ -679,14 +680,14 @@ def test_join_wire_decodes_to_the_ledger_join_and_merges_the_same(sent) -> None:
 
 
 def test_one_sender_refuses_a_delta_that_names_an_agent_twice() -> None:
-    w = M.wire_delta(LED3.delta())
-    twice = M.join_wire([w, w])
-    assert M.delta_from_wire(twice, N_SAMPLES, one_sender=False, name="inbox").n_parts == 2
+    w = D.wire_delta(LED3.delta())
+    twice = D.join_wire([w, w])
+    assert D.delta_from_wire(twice, N_SAMPLES, one_sender=False, name="inbox").n_parts == 2
     with pytest.raises(ProtocolError, match=r"^control\.delta\.parts\[1\]\.agent: agents must be strictly increasing"):
-        M.delta_from_wire(twice, N_SAMPLES, one_sender=True, name="control.delta")
-    down = M.join_wire([M.wire_delta(LED5.delta()), w])  # 5 then 3
+        D.delta_from_wire(twice, N_SAMPLES, one_sender=True, name="control.delta")
+    down = D.join_wire([D.wire_delta(LED5.delta()), w])  # 5 then 3
     with pytest.raises(ProtocolError, match=r"parts\[1\]\.agent: agents must be strictly increasing, got 5 then 3"):
-        M.delta_from_wire(down, N_SAMPLES, one_sender=True, name="d")
+        D.delta_from_wire(down, N_SAMPLES, one_sender=True, name="d")
     ctl = unpack(CONTROL)
     ctl["delta"] = {"parts": twice.parts, "idx": twice.idx, "val": twice.val, "stamp": twice.stamp}
     with pytest.raises(ProtocolError, match=r"control\.delta\.parts\[1\]\.agent"):
@@ -697,10 +698,10 @@ def test_one_sender_refuses_a_delta_that_names_an_agent_twice() -> None:
 
 
 def test_join_wire_of_none_or_one_delta() -> None:
-    assert M.join_wire([]) == M.EMPTY_DELTA
-    assert M.delta_from_wire(M.join_wire([]), 0, one_sender=True, name="d").n_parts == 0
-    w = M.wire_delta(LED3.delta())
-    assert M.join_wire([w]) is w
+    assert D.join_wire([]) == D.EMPTY_DELTA
+    assert D.delta_from_wire(D.join_wire([]), 0, one_sender=True, name="d").n_parts == 0
+    w = D.wire_delta(LED3.delta())
+    assert D.join_wire([w]) is w
 
 
 # ------------------------------------------------------------------ every decoder, generically

@@ -13,7 +13,7 @@ from rd2oc_swarm.coverage.delta import AGENT, Delta, Versions, join, least_versi
 from rd2oc_swarm.coverage.ledger import Ledger
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import parse_scenario
-from rd2oc_swarm.wire import messages
+from rd2oc_swarm.wire import deltas, messages
 from world.core import Body, Control, WorldCore, mirror_own_row
 
 from .helpers import SWARM, drive, small, state_payload
@@ -70,7 +70,7 @@ def test_each_inbox_is_the_senders_deltas_joined_as_received_with_the_least_of_t
             expect = sorted(j for j in sent if j != i and (min(i, j), max(i, j)) in pairs)
             assert inbox.heard == expect
             if not expect:
-                assert inbox.since is None and inbox.delta == messages.EMPTY_DELTA
+                assert inbox.since is None and inbox.delta == deltas.EMPTY_DELTA
                 continue
             checked += 1
             for f in ("parts", "idx", "val", "stamp"):  # the bytes as they arrived, joined in sender order
@@ -105,7 +105,7 @@ def test_a_missing_control_is_zero_acceleration_a_miss_and_nothing_relayed():
 def _controls(core, ids, held=None):
     """Empty deltas (relayed as they are) and, per agent, the report ``held(i)``."""
     held = held or (lambda i: Versions.of({}))
-    return {i: Control(np.zeros(core.n), Delta.empty(), messages.EMPTY_DELTA, held(i)) for i in ids}
+    return {i: Control(np.zeros(core.n), Delta.empty(), deltas.EMPTY_DELTA, held(i)) for i in ids}
 
 
 def test_an_agent_that_left_is_neither_moved_nor_routed():
@@ -160,7 +160,7 @@ def test_a_control_not_to_relay_feeds_the_mirror_only():
     led = Ledger(0, core.beta0)
     led.record(np.array([3, 5]), np.array([0.01, 0.02]))
     d = led.delta_for(None)
-    late = Control(np.zeros(core.n), d, messages.wire_delta(d), led.held(), relay=False)
+    late = Control(np.zeros(core.n), d, deltas.wire_delta(d), led.held(), relay=False)
     r = core.step([0, 1], {}, {0: late, **_controls(core, [1])})
     np.testing.assert_array_equal(core.bodies[0].consumed, led.consumed(0))
     assert r.coverage > 0
