@@ -49,7 +49,7 @@ from .manifolds.base import Manifold
 from .scenario import Scenario
 
 if TYPE_CHECKING:
-    from .coverage.metrics import GroundCost
+    from .coverage.ground_cost import GroundCost
 
 
 @dataclass

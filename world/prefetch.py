@@ -1,7 +1,7 @@
 """The finalizer's head start on the W2 metric: it follows the journal while the ticks run.
 
 Most of the finalizer's time after the last tick goes to the W2 metric's
-ground cost (:class:`rd2oc_swarm.coverage.metrics.GroundCost`): the exact
+ground cost (:class:`rd2oc_swarm.coverage.ground_cost.GroundCost`): the exact
 geodesic distances from the bins the agents visited to the target samples.
 A visited bin stays visited, so these can be computed while the run goes
 on. :class:`Prefetcher` is a thread of the finalizer child that reads the
@@ -93,7 +93,7 @@ class Prefetcher:
             self.error = f"{type(exc).__name__}: {exc}"
 
     def _follow(self) -> None:
-        from rd2oc_swarm.coverage.metrics import GroundCost
+        from rd2oc_swarm.coverage.ground_cost import GroundCost
         from rd2oc_swarm.runs.runlog import JournalFollower, unpack_array
         from rd2oc_swarm.scenario import parse_scenario
 

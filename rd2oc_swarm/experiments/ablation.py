@@ -36,7 +36,8 @@ import numpy as np
 
 from ..control.controller import AgentController
 from ..control.rd2oc import StageAResult
-from ..coverage.metrics import GroundCost, w2_static
+from ..coverage.ground_cost import GroundCost
+from ..coverage.metrics import w2_static
 from ..coverage.targets import Target
 from ..manifolds.base import Manifold
 from ..scenario import DEFAULT_SCENARIO, Scenario, named_scenario

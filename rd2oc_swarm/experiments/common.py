@@ -448,7 +448,7 @@ def run_w2(run: TeamRun, ticks: int | None = None, ground: Any = None) -> float:
     """W2 of the time-averaged measure of ``x_1 .. x_ticks`` (all agents, weight ``alpha_i``) to the target.
 
     The measure :func:`rd2oc_swarm.sim.run_metrics` uses, cut at ``ticks``
-    (default: all). ``ground`` is a :class:`~rd2oc_swarm.coverage.metrics.GroundCost`
+    (default: all). ``ground`` is a :class:`~rd2oc_swarm.coverage.ground_cost.GroundCost`
     for ``run``'s manifold and samples, reused across calls.
     """
     from ..coverage.metrics import w2

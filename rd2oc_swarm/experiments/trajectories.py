@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from ..coverage.metrics import GroundCost, w2_static
+from ..coverage.ground_cost import GroundCost
+from ..coverage.metrics import w2_static
 from ..scenario import DEFAULT_SCENARIO, Scenario, named_scenario
 from .common import (
     TeamRun,

@@ -37,7 +37,7 @@ import numpy as np
 from ..errors import ConfigError
 
 if TYPE_CHECKING:
-    from ..coverage.metrics import GroundCost
+    from ..coverage.ground_cost import GroundCost
 
 JOURNAL = "ticks.msgpack"
 #: Version of the journal's record layout.

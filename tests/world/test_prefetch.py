@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from rd2oc_swarm.coverage.metrics import GroundCost
+from rd2oc_swarm.coverage.ground_cost import GroundCost
 from rd2oc_swarm.runs.runlog import JOURNAL, assemble, finalize, read_journal
 from world.prefetch import Prefetcher, idle_policy_for_this_thread
 
