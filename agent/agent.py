@@ -311,6 +311,7 @@ class AgentProcess:
 
     def _loop(self, session: Any, core: AgentCore) -> int:
         world_gone_since: float | None = None
+        tick_when_gone = -1
         while self.stop_signal is None:
             self.wake.wait(0.2)
             self.wake.clear()
@@ -323,12 +324,13 @@ class AgentProcess:
                 if not present:
                     if world_gone_since is None:
                         world_gone_since = time.monotonic()
+                        tick_when_gone = core.last_tick
                         self.log(
                             f"the world's token is gone at tick {core.last_tick}; waiting up to {self.world_timeout:g} s"
                         )
                 elif world_gone_since is not None:
                     world_gone_since = None
-                    if not self._same_run(session, core):
+                    if not self._same_run(session, tick_when_gone):
                         return EXIT_OK
             if world_gone_since is not None and time.monotonic() - world_gone_since > self.world_timeout:
                 self.log(f"no world for {self.world_timeout:g} s: exiting")
@@ -336,14 +338,19 @@ class AgentProcess:
         self.log(f"{signal.Signals(self.stop_signal).name}: exiting at tick {core.last_tick}")
         return EXIT_OK
 
-    def _same_run(self, session: Any, core: AgentCore) -> bool:
-        """After the world's token came back: is it still this run (its tick not behind ours)?"""
+    def _same_run(self, session: Any, tick_when_gone: int) -> bool:
+        """After the world's token came back: is it still this run (its tick not behind ``tick_when_gone``)?
+
+        ``tick_when_gone`` is the last tick handled when the token went: states
+        the callback handles while the setup query waits (a world that is back
+        sends them) must not make the world's answer look behind.
+        """
         try:
             setup = self.query_setup(session, time.monotonic() + self.world_timeout)
         except SetupRefused as exc:
             self.log(f"the world that came back refused this agent: {exc}")
             return False
-        if setup is None or setup.tick < core.last_tick:
+        if setup is None or setup.tick < tick_when_gone:
             self.log("a world came back, but not this run's: exiting")
             return False
         self.log(f"the world is back at tick {setup.tick}: going on")

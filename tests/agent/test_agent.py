@@ -209,6 +209,33 @@ def test_the_state_callback_answers_at_once_and_stops_after_the_final_state(worl
     assert len(proc._pub.sent) == 2 and proc._core.last_tick == 1
 
 
+def test_states_handled_while_asking_a_returning_world_do_not_make_it_look_like_another_run(world, capsys):
+    """The callback keeps handling states while the main thread asks the world that came back for its setup.
+
+    The world answered at tick 2, then sent the state of tick 3, handled before the answer was read: it is
+    still the run the agent left at tick 1.
+    """
+    import signal
+
+    proc = AgentProcess(SWARM, 0, conf=None, setup_timeout=1.0, world_timeout=5.0)
+    proc._core, proc._pub = _agent(world), _Pub()
+    for k in (0, 1):
+        proc._on_state(_sample(state_payload(_at(world, k), 0)))
+    reply = msgspec.structs.replace(setup_for(world, 0), tick=2)
+
+    def query_setup(session, deadline):
+        proc._on_state(_sample(state_payload(_at(world, 3), 0)))
+        proc.stop_signal = signal.SIGTERM  # end the loop after this decision
+        return reply
+
+    proc.query_setup = query_setup
+    proc._world = [False, True]  # the world's token went, and came back
+    assert proc._loop(session=None, core=proc._core) == 0
+    err = capsys.readouterr().err
+    assert "the world is back at tick 2: going on" in err and "not this run's" not in err
+    assert proc._core.last_tick == 3
+
+
 def test_an_unusable_setup_is_a_config_error(world):
     setup = setup_for(world, 0)
     bad = msgspec.structs.replace(setup, scenario={"manifold": {"kind": "torus"}})

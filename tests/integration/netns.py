@@ -158,7 +158,10 @@ class HostSwarm:
             s = self.status()
             return s if s is not None and pred(s) else None
 
-        return wait_until(check, timeout, what, interval=0.1)
+        try:
+            return wait_until(check, timeout, what, interval=0.1)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; the last status: {self.status()}\n{self.text()}") from None
 
     def stop(self) -> None:
         """Ask the world to end the run (``rd2oc-swarm stop``)."""

@@ -80,11 +80,15 @@ def test_cut_link_stalls_that_hosts_agents_and_they_rejoin(swarm_over, hosts):
         # the ticks waited for them (misses) until the router-router lease ended
         assert all(agent(cut, i)["misses"] >= 1 for i in B), cut["agents"]
         assert all(agent(cut, i)["alive"] for i in C), cut["agents"]
-        later = sw.wait_status(lambda s: s["tick"] >= cut["tick"] + 20, 30, "ticks going on with host C's agents")
+        # the tick during which their tokens went still counts them (a miss, one coasting step); from the
+        # next one on they are out, and stay where they are
+        out = sw.wait_status(lambda s: s["tick"] >= cut["tick"] + 2, 30, "ticks after host B's agents dropped")
+        later = sw.wait_status(lambda s: s["tick"] >= out["tick"] + 20, 30, "ticks going on with host C's agents")
         assert all(agent(later, i)["alive"] and agent(later, i)["misses"] == 0 for i in C), later["agents"]
-        assert all(not agent(later, i)["alive"] and agent(later, i)["x"] == agent(cut, i)["x"] for i in B), (
-            "host B's agents moved while cut off"
+        assert all(not agent(later, i)["alive"] and agent(later, i)["x"] == agent(out, i)["x"] for i in B), (
+            f"host B's agents moved while cut off: {[agent(out, i) for i in B]}, then {[agent(later, i) for i in B]}"
         )
+        assert all(agent(later, i)["misses"] == agent(out, i)["misses"] for i in B), "misses counted while out"
     finally:
         hosts.set_link(0, up=True)
 
