@@ -621,11 +621,29 @@ def test_protocol_md_part_columns_match_the_ledger():
 
 
 # ====================================================================== references
-@pytest.mark.parametrize("name", CHECKED_DOCS)
+#: A path that climbs out of its file's folder: ``../x``, ``../../x/y``.
+_CLIMB = re.compile(r"(?<![\w.])((?:\.\./)+[\w.-]+(?:/[\w.-]+)*)")
+_ALL_DOCS = sorted(p.relative_to(ROOT).as_posix() for p in [ROOT / "README.md", *DOCS.glob("*.md")])
+
+
+@pytest.mark.parametrize("name", _ALL_DOCS)
 def test_no_reference_outside_the_repository(name):
-    bad = [f"  line {no}: {line.strip()}" for no, line in enumerate(_read(name).splitlines(), start=1)
-           if re.search(r"\.\./shared|(?<![\w/])shared/notes|(?<![\w.])\.\./\.\./", line)]  # fmt: skip
-    assert not bad, f"docs/{name} refers to files outside the repository:\n" + "\n".join(bad)
+    """Every ``../`` path resolves, from the file's folder, to something this repository holds."""
+    path = ROOT / name
+    bad = []
+    for no, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        for ref in _CLIMB.findall(line):
+            target = (path.parent / ref).resolve()
+            if not (target.is_relative_to(ROOT) and target.exists()):
+                bad.append(f"  line {no}: {ref}")
+    assert not bad, f"{name} refers to files outside the repository:\n" + "\n".join(bad)
+
+
+def test_climbing_paths_are_found():
+    assert _CLIMB.findall("see ../README.md and ../../notes/x.md, not a..b or ./x") == [
+        "../README.md",
+        "../../notes/x.md",
+    ]
 
 
 _PACKAGES = ("rd2oc_swarm", "world", "agent", "benchmarks")
