@@ -143,3 +143,12 @@ def test_console_entry_point_runs_as_a_process(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert (out / "metrics.json").exists()
+
+
+def test_an_out_that_cannot_be_created_is_one_line_and_exit_2(tmp_path, capsys):
+    (tmp_path / "file").write_text("a file, not a folder")
+    out = tmp_path / "file" / "run"
+    assert main(["simulate", "--scenario", "flat", *SMALL, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rd2oc-swarm simulate: error: --out: cannot create") and err.count("\n") == 1
+    assert "Traceback" not in err

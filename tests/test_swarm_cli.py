@@ -64,3 +64,10 @@ def test_launch_refuses_the_removed_agent_niceness(capsys):
         main(["launch", "--agent-nice", "5"])
     assert exc.value.code == 2
     assert "unrecognized arguments: --agent-nice" in capsys.readouterr().err
+
+
+def test_launch_with_an_out_that_cannot_be_created_is_one_line_and_exit_2(tmp_path, capsys):
+    (tmp_path / "file").write_text("a file, not a folder")
+    assert main(["launch", "--scenario", "sphere", "--out", str(tmp_path / "file" / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rd2oc-swarm launch: error: --out: cannot create") and err.count("\n") == 1

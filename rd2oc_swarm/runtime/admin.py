@@ -38,6 +38,8 @@ def admin_request(session: Any, swarm: str, verb: str, payload: bytes, timeout: 
         try:
             message = messages.decode(raw, messages.ErrorReply, swarm, "error").error
         except ProtocolError:
+            if time.monotonic() - start >= 0.9 * timeout:
+                break  # zenoh's own error at the timeout (a world that holds the query and never answers)
             message = raw[:200].decode(errors="replace")
         raise AdminError(f"{verb}: the world refused: {message}")
     waited = time.monotonic() - start

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -111,3 +112,47 @@ def test_router_refuses_a_taken_port_with_exit_status_1() -> None:
         assert first.wait(timeout=20) == 0
     finally:
         stop(first)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+def test_status_of_an_unknown_swarm_says_how_long_it_waited() -> None:
+    """Nothing serves the key: zenoh ends the query at once, and the message says so; a silent server: the timeout."""
+    from rd2oc_swarm.runtime.admin import AdminError, query_status
+    from rd2oc_swarm.wire.keys import admin_key
+
+    proc, lines = start_router("--listen", "tcp/127.0.0.1:0")
+    try:
+        endpoints = wait_ready(proc, lines)
+        cli = subprocess.run(
+            [sys.executable, "-m", "rd2oc_swarm.cli", "status", "--swarm", "nobody", "--connect", endpoints[0],
+             "--timeout", "5"],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        assert cli.returncode == 1, cli.stderr
+        assert "no world of swarm 'nobody' is reachable" in cli.stderr and "no answer after" in cli.stderr
+        waited = float(cli.stderr.split("no answer after ")[1].split(" s")[0])
+        assert 0.0 <= waited < 5.0
+        conf = zenoh_config("client", connect=endpoints)
+        with open_session(conf) as world, open_session(conf) as admin:
+            held: list = []  # a query kept unanswered and alive: zenoh ends it only at the timeout
+            silent = world.declare_queryable(admin_key("mute", "status"), held.append)
+            deadline = time.monotonic() + 10.0
+            while True:  # until the queryable's declaration has reached the router
+                start = time.monotonic()
+                try:
+                    query_status(admin, "mute", timeout=1.0)
+                except AdminError as exc:
+                    if "answered within" in str(exc) or time.monotonic() > deadline:
+                        message = str(exc)
+                        break
+                else:
+                    pytest.fail("a queryable that never answers gave a status")
+            assert re.search(r"no world of swarm 'mute' answered within 1\.\d s", message), message
+            assert time.monotonic() - start >= 0.9
+            held.clear()
+            silent.undeclare()
+        os.kill(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        stop(proc)
