@@ -60,7 +60,9 @@ from typing import Any
 
 import numpy as np
 
+from rd2oc_swarm.argtypes import seconds
 from rd2oc_swarm.control.controller import AgentController
+from rd2oc_swarm.coverage.delta import Delta
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
 from rd2oc_swarm.runtime.processes import (
     LIFELINE_SIGNAL,
@@ -150,6 +152,14 @@ class AgentCore:
         assert self.key is not None
         return self.key
 
+    def control_payload(self, tick: int, u: np.ndarray, delta: Delta, final: bool) -> bytes:
+        """The (unsigned) control of ``tick``: ``u``, this tick's outgoing ``delta`` and the agent's report."""
+        c = self.controller
+        return messages.encode_control(
+            self.swarm, self.agent_id, tick, u, delta, c.held(), done=final or c.done, pid=self.pid,
+            rejected=self.rejected, known=max(self._mass0 - c.mass, 0.0),
+        )  # fmt: skip
+
     def handle(self, payload: bytes) -> tuple[bytes | None, bool]:
         """One state in, in the simulator's tick order (:mod:`rd2oc_swarm.sim`); its control out.
 
@@ -170,11 +180,7 @@ class AgentCore:
         if state.tick > 0:
             c.consume(state.x, check=False)
         u = np.zeros(self.n) if state.final else c.plan(state.x, state.v, check=False).u
-        delta = c.outgoing(state.since)
-        out = messages.encode_control(
-            self.swarm, self.agent_id, state.tick, u, delta, c.held(), done=bool(state.final or c.done),
-            pid=self.pid, rejected=self.rejected, known=max(self._mass0 - float(c.ledger.belief_view.sum()), 0.0),
-        )  # fmt: skip
+        out = self.control_payload(state.tick, u, c.outgoing(state.since), bool(state.final))
         if self.key is not None:
             out = messages.encode_signed(out, "control", self.swarm, self.agent_id, self.key)
         return out, state.final
@@ -363,16 +369,6 @@ class AgentProcess:
 
 
 # ==================================================================== command line
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
-    return value
-
-
 def _agent_id(text: str) -> int:
     try:
         return keys.validate_agent_id(int(text), "--id")
@@ -386,14 +382,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=_agent_id, required=True, help="agent id, a non-negative integer")
     p.add_argument(
         "--setup-timeout",
-        type=_seconds,
+        type=seconds,
         default=30.0,
         metavar="S",
         help="seconds to wait for the world's setup (default 30)",
     )
     p.add_argument(
         "--world-timeout",
-        type=_seconds,
+        type=seconds,
         default=10.0,
         metavar="S",
         help="seconds to wait for a world that went away before exiting (default 10)",

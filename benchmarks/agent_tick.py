@@ -65,10 +65,7 @@ def handle_timed(core: Any, payload: bytes, spent: dict[str, float], clock: Call
     t4 = clock()
     delta = c.outgoing(state.since)
     t5 = clock()
-    out = messages.encode_control(
-        core.swarm, core.agent_id, state.tick, u, delta, c.held(), done=bool(state.final or c.done),
-        pid=core.pid, rejected=core.rejected, known=max(core._mass0 - float(c.ledger.belief_view.sum()), 0.0),
-    )  # fmt: skip
+    out = core.control_payload(state.tick, u, delta, bool(state.final))
     t6 = clock()
     for name, a, b in zip(PHASES, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6), strict=True):
         spent[name] += b - a
@@ -125,7 +122,7 @@ def replay(
             parts.append(len(inbox.delta.parts) // 40)  # 5 int64 per part
             entries.append(len(inbox.delta.idx) // 8)
             sizes.append(len(payload))
-        world.step(ids, inboxes, controls, set(), final=final)
+        world.step(ids, controls, set(), final=final)
     turns = len(sizes)
     per_us = {name: 1e6 * spent[name] / turns for name in PHASES}
     figures = {

@@ -14,8 +14,6 @@ Pairs: ``x`` area-uniform, ``y = Exp_x(v)`` with ``|v|`` uniform in
 ``[0, max_frac] * log_radius`` (default 0.9). Each figure is the best of
 ``--repeat`` runs (wall clock), so other load on the machine only ever makes
 figures worse.
-
-Also runs as ``python -m benchmarks.geometry``.
 """
 
 from __future__ import annotations

@@ -39,8 +39,7 @@ has ``sch_netem`` (otherwise it is skipped and the reason printed).
 The benchmark watches through a unix socket the world host's router also
 listens on (a filesystem path is reachable from every namespace). Needs
 root and iproute2; it exits 1 with the reason where namespaces cannot be
-made. ``--json`` prints one JSON line instead of the table. Also runs as
-``python -m benchmarks.netns``.
+made. ``--json`` prints one JSON line instead of the table.
 """
 
 from __future__ import annotations
@@ -67,7 +66,7 @@ from rd2oc_swarm.runtime.processes import child_env
 
 from .launch_figures import percentiles
 from .namespaces import NetnsError, Star, ip, unavailable_reason
-from .swarm import BenchError
+from .swarm import BenchError, scenario_args
 from .watch import StatusWatcher
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -371,13 +370,6 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def scenario_args(args: argparse.Namespace, agents: int, steps: int) -> list[str]:
-    out = ["--scenario", args.scenario, "--agents", str(agents), "--steps", str(steps), "--seed", str(args.seed)]
-    if args.samples is not None:
-        out += ["--samples", str(args.samples)]
-    return out
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit code (0 done, 1 a run failed or no namespaces here, 2 bad arguments)."""
     args = _parser().parse_args(argv)
@@ -409,7 +401,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             plan: list[tuple[str, float | None]] = [(k, None) for k in ARMS]
             if args.delay_ms is not None:
                 plan.append(("netns", args.delay_ms))
-            ticks_args = scenario_args(args, args.agents, args.steps)
+            ticks_args = scenario_args(args.scenario, args.agents, args.steps, args.seed, args.samples)
             for n, (kind, delay) in enumerate(plan):
                 try:
                     result["ticks"].append(
@@ -424,7 +416,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 pos = r.pop("positions")
                 r["max_abs_dx_vs_loopback"] = float(np.abs(pos - ref).max()) if pos.shape == ref.shape else float("nan")
             if not args.no_startup:
-                start_args = scenario_args(args, args.startup_agents, 100000)
+                start_args = scenario_args(args.scenario, args.startup_agents, 100000, args.seed, args.samples)
                 for kind in ("loopback", "netns"):
                     result["startup"].append(startup_run(kind, base / f"startup-{kind}", start_args, args.startup_agents,
                                                          args.timeout))  # fmt: skip

@@ -7,7 +7,7 @@ scenario's samples, then 8 agents at 400, 1600 and 3200 samples) it runs
 optimal transport) separately; it prints the ticks run, coverage progress,
 W2 against W2 of agents left at their starts, the method's time per agent
 and tick, and the mean ledger entries per delta. ``--json`` prints one JSON
-line. Also runs as ``python -m benchmarks.sim``.
+line.
 """
 
 from __future__ import annotations

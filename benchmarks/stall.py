@@ -16,7 +16,6 @@ SIGCONT): before it, inside it and the two ticks after it, and later (a
 swarm that recovers has none later); the world's overruns (a tick it
 could not finish in time shifts the next one), late controls, and the
 control latency outside the stretch. ``--json`` prints one JSON line.
-Also runs as ``python -m benchmarks.stall``.
 """
 
 from __future__ import annotations
@@ -156,7 +155,6 @@ def stall_figures(run: dict[str, Any], first: int, last: int) -> dict[str, Any]:
 def stall_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
     """One realtime launch, frozen as ``args`` says."""
     sc = scenario_args(args.scenario, args.agents, args.steps, args.seed, args.samples)
-    extra: list[str] = []
 
     def during(pids: dict[str, Any], run_dir: Path, deadline: float) -> dict[str, Any]:
         return freeze_swarm(pids, run_dir, deadline, args.at, args.freeze / 1e3, args.period / 1e3, args.count)
@@ -171,7 +169,6 @@ def stall_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
         args.ready_timeout,
         args.interval,
         False,
-        extra,
         during=during,
     )
     frozen = run["during"]

@@ -15,7 +15,7 @@ end):
    would share the two cores with the swarm whose wall time is measured
    (``docs/benchmarks.md`` has the figures). Their CPU figures are over the tick
    loop as the journal times it, from the launcher's ready line.
-2. **Real time.** ``launch --realtime`` (default 32 agents, 150 ticks at the
+2. **Real time.** ``launch --realtime`` (default 32, 64 and 128 agents, 150 ticks at the
    scenario's ``dt``), ``--realtime-repeat`` times one after the other
    (default 3; the goal is judged on the median run's missed share, as the
    lockstep ratio is of medians, and every run's share, latency and steal
@@ -44,8 +44,7 @@ world's view, from its put of the state to its zenoh callback receiving the
 control (both router hops and the agent's work, not the world's own queue
 before it handles the control); the probe's includes its own hop from the
 router instead. ``--json``
-prints one JSON line instead of the table. Also runs as
-``python -m benchmarks.swarm``.
+prints one JSON line instead of the table.
 """
 
 from __future__ import annotations
@@ -189,12 +188,11 @@ def run_launch(
     ready_timeout: float,
     interval: float,
     probe: bool,
-    extra: Sequence[str] = (),
     during: Callable[[dict[str, Any], Path, float], Any] | None = None,
 ) -> dict[str, Any]:
     """One ``rd2oc-swarm launch`` with ``/proc`` sampling and (optionally) the tick probe.
 
-    ``extra``: more ``launch`` options. ``during``:
+    ``during``:
     called once the swarm is ready, with the run's ``pids.json`` as it is
     then, the run folder and the deadline (monotonic); what it returns is
     the result's ``during`` (:mod:`benchmarks.stall` freezes the
@@ -235,7 +233,6 @@ def run_launch(
         f"{tick_timeout:g}",
         "--ready-timeout",
         f"{ready_timeout:g}",
-        *extra,
     )
     sampler = ProcSampler(interval)
     tick_probe: TickProbe | None = None
@@ -339,7 +336,6 @@ def lockstep_bench(args: argparse.Namespace, base: Path) -> dict[str, Any]:
                     args.ready_timeout,
                     args.interval,
                     False,
-                    _launch_extra(args),
                 )
         a, b = got["launch"]["positions"], got["simulate"]["positions"]
         diffs.append(float(np.abs(a - b).max()) if a.shape == b.shape else None)
@@ -393,7 +389,6 @@ def realtime_bench(args: argparse.Namespace, base: Path, agents: int) -> dict[st
             args.ready_timeout,
             args.interval,
             args.probe,
-            _launch_extra(args),
         )
         summaries.append(launch_summary(run))
         dts.append(float(run["metrics"]["dt"]))
@@ -418,10 +413,6 @@ def realtime_bench(args: argparse.Namespace, base: Path, agents: int) -> dict[st
         "goal_met": missed is not None and missed < GOAL_MISSED_PCT,
     })  # fmt: skip
     return summary
-
-
-def _launch_extra(args: argparse.Namespace) -> list[str]:
-    return []
 
 
 def _parser() -> argparse.ArgumentParser:

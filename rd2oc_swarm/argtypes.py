@@ -42,14 +42,6 @@ def seconds(text: str) -> float:
     return value
 
 
-def niceness(text: str) -> int:
-    """A nice value to add, 0 to 19."""
-    value = _integer(text, 0, "an integer in [0, 19]")
-    if value > 19:
-        raise argparse.ArgumentTypeError(f"expected an integer in [0, 19], got {text!r}")
-    return value
-
-
 # ----------------------------------------------------------- scenario options
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """``--scenario/--config``, ``--agents``, ``--samples``, ``--steps``, ``--seed`` (as ``simulate``)."""

@@ -72,7 +72,7 @@ def _agent_id(text: str) -> int:
 
 
 # ----------------------------------------------------------------- launch
-def _agent_args(args: argparse.Namespace, pieces: frozenset[str]) -> list[str]:
+def _agent_args(args: argparse.Namespace) -> list[str]:
     """The options this launcher passes to each agent it starts."""
     return [] if args.world_timeout is None else ["--world-timeout", str(args.world_timeout)]
 
@@ -115,7 +115,7 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
             connect=list(args.connect or ()),
             router_connect=list(args.router_connect or ()),
             router_config=args.router_config,
-            agent_args=_agent_args(args, pieces),
+            agent_args=_agent_args(args),
             key_file=None if args.key_file is None else str(Path(args.key_file).resolve()),
         )
         opts.check()

@@ -345,7 +345,6 @@ class WorldCore:
     def step(
         self,
         ids: list[int],
-        inboxes: dict[int, Inbox],
         controls: dict[int, Control],
         left: set[int] = frozenset(),
         final: bool = False,
@@ -357,8 +356,6 @@ class WorldCore:
         ----------
         ids : list of int
             Agents that took part (were sent a state), increasing.
-        inboxes : dict
-            The inbox each of them was sent.
         controls : dict
             The control applied for each agent that answered (or a late
             one); the others get ``u = 0`` and a miss.

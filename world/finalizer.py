@@ -20,8 +20,7 @@ finishing), and dies with the world (its lifeline:
 :func:`~rd2oc_swarm.runtime.processes.die_with_parent`). It never touches
 zenoh.
 
-Why it exists, with the figures: ``docs/benchmarks.md`` (a lockstep launch
-ends about a second sooner after its last tick).
+Why it exists, with the figures: ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations

@@ -91,8 +91,6 @@ LEAVE_GRACE = 0.2
 #: Seconds an agent process gets to end after the world's last tick before it is signalled.
 CHILD_GRACE = 3.0
 
-PHASES = ("waiting", "running", "finishing", "finished")
-
 
 class World(Queries):
     """One run of the world (see the module docstring).
@@ -241,7 +239,9 @@ class World(Queries):
         -------
         int
             0 after a normal end (last tick, stop, first SIGINT/SIGTERM); 1
-            after an abort (second signal) or when no agent ever joined.
+            after an abort (second signal), when no agent ever joined, when
+            the world's parent died (the journal is kept, no final files), or
+            when the final files could not be written.
         """
         import zenoh
 
@@ -549,7 +549,7 @@ class World(Queries):
         self.log(f"no agent joined within {self.start_timeout:g} s")
         return False
 
-    def _begin_tick(self, final: bool) -> tuple[list[int], dict[int, list]]:
+    def _begin_tick(self, final: bool) -> list[int]:
         ids = self.core.active_ids()
         inboxes = {i: self.core.take_inbox(i) for i in ids}
         self.awaiting = set(ids)
@@ -572,7 +572,7 @@ class World(Queries):
             for i, payload in zip(ids, payloads):
                 self._publisher(i).put(payload)
                 sent_at[i] = time.monotonic()
-        return ids, inboxes
+        return ids
 
     def _record(self, result: TickResult) -> None:
         assert self.journal is not None
@@ -609,7 +609,7 @@ class World(Queries):
                 tick_start = time.monotonic()
                 continue
             idle_since = None
-            ids, inboxes = self._begin_tick(final)
+            ids = self._begin_tick(final)
             if self.mode == "lockstep" or final:
                 deadline = time.monotonic() + self.tick_timeout
                 while self.awaiting and not self.abort and time.monotonic() < deadline:
@@ -637,7 +637,7 @@ class World(Queries):
                         controls[i] = Control(b.late_u, self._late_deltas.get(i), relay=False)
                 for i in ids:
                     self.core.bodies[i].late_u = None
-            result = self.core.step(ids, inboxes, controls, self.left, final=final, missed=missed)
+            result = self.core.step(ids, controls, self.left, final=final, missed=missed)
             self._record(result)
             if final:
                 return (self.stop_requested or "steps"), self.stop_requested is None

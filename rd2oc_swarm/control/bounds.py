@@ -71,7 +71,7 @@ class _ChordBounds:
         """``lb(x, q_j)`` for every sample, shape (N,)."""
         return self._vector(x) @ self.cols
 
-    def some(self, x: np.ndarray, idx: list[int]) -> np.ndarray:
+    def some(self, x: np.ndarray, idx: list[int] | np.ndarray) -> np.ndarray:
         """``lb(x, q_j)`` for the samples ``idx``, shape (k,)."""
         return self.rows[idx] @ self._vector(x)
 
@@ -148,7 +148,7 @@ class _Listing:
 
 
 class _DistanceCache:
-    """What one agent learnt of its distances, kept between calls (see the module docstring).
+    """What one agent learnt of its distances, kept between calls (:mod:`rd2oc_swarm.control.selection` says how).
 
     At the anchor (the base point of the last call): ``here``, the exact
     results found there by sample index; ``lb``, the lower-bound array (made

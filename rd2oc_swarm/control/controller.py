@@ -93,17 +93,17 @@ class AgentController:
         return self._steps
 
     @property
-    def done(self) -> bool:
-        """``steps >= capacity``, or the belief holds no more than ``MASS_RTOL * alpha``."""
-        return self._is_done(self._ledger.belief_view)
-
-    def _is_done(self, belief: np.ndarray) -> bool:
-        if self._steps >= self.capacity:
-            return True
+    def mass(self) -> float:
+        """Total remaining mass of the belief (summed again only after the ledger changed)."""
         changes = self._ledger.changes
         if changes != self._mass_at:
-            self._mass_at, self._mass = changes, float(belief.sum())
-        return self._mass <= MASS_RTOL * self.alpha
+            self._mass_at, self._mass = changes, float(self._ledger.belief_view.sum())
+        return self._mass
+
+    @property
+    def done(self) -> bool:
+        """``steps >= capacity``, or the belief holds no more than ``MASS_RTOL * alpha``."""
+        return self._steps >= self.capacity or self.mass <= MASS_RTOL * self.alpha
 
     # -------------------------------------------------------------- method
     def plan(self, x: object, v: object, check: bool = True) -> StageAResult:
@@ -125,10 +125,10 @@ class AgentController:
             v = check_shape(m.check_tangent(x, v, "v"), (m.ambient_dim,), "v")
         x = np.asarray(x, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
-        belief = self._ledger.belief_view
-        if self._is_done(belief):
+        if self.done:
             self._pending = False
             return _brake(m, x, v, self._k_v)
+        belief = self._ledger.belief_view
         res = _stage_a(m, x, v, self._samples, self._bounds, belief, self.alpha, self._k_p, self._k_v, self._cache)
         self._steps += 1
         self._pending = True

@@ -83,7 +83,7 @@ class StageAResult:
     eta : ndarray, shape=[k, n]
         ``Log_x(q_j)`` (the far fallback where ``far``).
     far : ndarray of bool, shape=[k]
-        Samples whose Log was unavailable (see the module docstring).
+        Samples whose Log was unavailable (see :mod:`rd2oc_swarm.control.selection`).
     eta_lin : ndarray, shape=[n]
         ``sum pi_j eta_j / sum pi_j``; 0 when nothing is left.
     u : ndarray, shape=[n]

@@ -20,13 +20,12 @@ the Logs anyway); a visited candidate is final once its score is below the
 key of every unvisited listed one and below ``rest``. Once the budget is
 covered, the candidates whose key is still below the cut are visited
 ``CUT_BLOCK`` at first and twice as many each batch after, not all at once: a
-far one scores its key, which lowers the cut to it (late in a mission, near
-samples with long geodesics behind a ring of far ones made single Stage B
-calls of over a hundred failing Logs). The result is the exact ranking's
+far one scores its key, which lowers the cut to it, so a ring of far
+candidates costs a few Log calls, not one for each. The result is the exact ranking's
 selection, ties broken by sample index. Weights only decrease, which the
 reuse below relies on.
 
-What :class:`AgentController` reuses (the cost changes, never the selection):
+What :class:`~rd2oc_swarm.control.controller.AgentController` reuses (the cost changes, never the selection):
 
 - At one base point: the lower bounds, and the exact distances and Logs
   found there (Stage B at ``x_{k+1}`` and the next Stage A, both at
@@ -256,7 +255,8 @@ def _select(
     elif not weighted and previous is not None and len(previous.idx) <= REUSE_MAX and previous.rest_at(x) > 0.0:
         # Stage B one move after the last: the candidates listed there, whose bound carries over.
         rest, full = previous.rest_at(x), previous.full
-        list_these(previous.idx, bounds.some(x, previous.idx).tolist(), beta[previous.idx].tolist())
+        at = np.array(previous.idx)
+        list_these(previous.idx, bounds.some(x, at).tolist(), beta[at].tolist())
     else:
         rest, full = extend(0, FIRST_BLOCK)
     vis: list[tuple] = []  # visited: (score, index, beta, _Exact)

@@ -11,9 +11,7 @@ manifold with finite ``log_radius``, ``n_helpers`` area-uniform points (fixed
 seed), each joined to its ``k`` nearest neighbours (chord) by an edge of
 exact geodesic length; a point that is not a node joins through its ``k``
 nearest nodes. A path of geodesic pieces is never shorter than the geodesic,
-so the fallback is an upper bound of the true distance (on a sphere with a
-reduced ``log_radius``, 150 samples and the defaults, at most a few per cent
-above it; the tests check 6 %).
+so the fallback is an upper bound of the true distance.
 
 Which pairs are solved exactly: if ``dist`` solves the pairs of longest chord
 (a probe), every pair with chord ``< log_radius`` is tried (a sphere: all of

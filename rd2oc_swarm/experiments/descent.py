@@ -146,7 +146,7 @@ def _cluster(manifold: Manifold, centre: np.ndarray, offsets: np.ndarray, frame:
 def _tracking_runs(
     manifold: Manifold, scenario: Scenario, lqr: LQRSolution, runs: int, steps: int, rng: np.random.Generator
 ) -> tuple[list[tuple], int]:
-    """Step records of ``runs`` tracking runs (columns :data:`COLUMNS`); and the skipped count."""
+    """Step records of ``runs`` tracking runs (columns :data:`~rd2oc_swarm.experiments.descent_estimates.COLUMNS`); and the skipped count."""
     alpha = alpha_for(scenario.alpha_convention, scenario.capacities, 0)
     beta = np.full(CLUSTER_SIZE, alpha / CLUSTER_SIZE)
     rows, skipped = [], 0

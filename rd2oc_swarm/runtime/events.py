@@ -1,9 +1,8 @@
 """Events from zenoh's callback threads to a process's main loop (the world's, an agent's).
 
-A ``queue.SimpleQueue`` (its put and get are in C: a ``queue.Queue``'s
-Python-level locking cost about as much as the rest of the hand-over) with
-a bound: beyond it an event is dropped and counted, never blocking a
-callback thread.
+A ``queue.SimpleQueue`` (put and get in C, no Python-level lock) with a
+bound: beyond it an event is dropped and counted, never blocking a callback
+thread.
 """
 
 from __future__ import annotations

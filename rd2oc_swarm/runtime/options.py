@@ -155,7 +155,6 @@ class LaunchOptions:
     zenoh_set : list of (key, value)
     ready_timeout : float
         Seconds to wait for the world and every agent.
-    quiet : bool
     world_args : list of str
         Further options for the world.
     pieces : frozenset of str
@@ -186,7 +185,6 @@ class LaunchOptions:
     zenoh_config: str | None = None
     zenoh_set: list[tuple[str, str]] = field(default_factory=list)
     ready_timeout: float = 60.0
-    quiet: bool = False
     world_args: list[str] = field(default_factory=list)
     pieces: frozenset[str] = frozenset(PIECES)
     agent_ids: list[int] | None = None

@@ -6,8 +6,8 @@ line to stdout, flushed::
     router ready on tcp/127.0.0.1:7447
 
 (the endpoints it actually listens on, space-separated; with port 0 the port
-the system chose). It runs until SIGINT or SIGTERM, then closes its session
-and exits 0. It exits 2 on a bad option or configuration file, 1 if it cannot
+the system chose). It runs until SIGINT, SIGTERM or its lifeline's signal
+(its parent died), then closes its session and exits 0. It exits 2 on a bad option or configuration file, 1 if it cannot
 listen (e.g. the port is taken), after a message on stderr.
 
 Zenoh's own log (``RUST_LOG=info``) also goes to stdout: a reader of the

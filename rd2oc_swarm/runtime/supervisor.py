@@ -5,7 +5,8 @@ world, the agent starter and its agents), the session it watches the world
 through, and the signal it was stopped by. Its children get
 :func:`~rd2oc_swarm.runtime.processes.child_env` with a lifeline to this
 process (:func:`~rd2oc_swarm.runtime.processes.die_with_parent`): if the
-launcher dies, even by SIGKILL, every one of them gets SIGTERM from the
+launcher dies, even by SIGKILL, every one of them gets
+:data:`~rd2oc_swarm.runtime.processes.LIFELINE_SIGNAL` (SIGHUP) from the
 kernel and ends, and so do their own children.
 """
 

@@ -83,7 +83,7 @@ def drive(
             decoded[i] = decode_reply(core, i, reply)
         if seen is not None:
             seen(k, inboxes, decoded)
-        result = core.step(ids, inboxes, {i: world_control(c) for i, c in decoded.items()}, final=final)
+        result = core.step(ids, {i: world_control(c) for i, c in decoded.items()}, final=final)
         results.append(result)
         if journal is not None:
             journal.append(tick_record(core, result, [], wall=0.01 * k))

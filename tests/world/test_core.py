@@ -115,7 +115,7 @@ def test_an_agent_that_left_is_neither_moved_nor_routed():
         b.v = np.array([1.0, 0.0])
     ids = core.active_ids()
     before = core.bodies[2].x.copy()
-    r = core.step(ids, {}, _controls(core, [0, 1]), left={2})
+    r = core.step(ids, _controls(core, [0, 1]), left={2})
     assert r.left == [2] and r.missed == []
     np.testing.assert_array_equal(core.bodies[2].x, before)
     assert core.bodies[0].x[0] > r.x[0][0]  # the others coast on
@@ -137,7 +137,7 @@ def test_deltas_reach_exactly_the_agents_within_range(seed, comm_range):
         b.x = core.manifold.project(rng.standard_normal(3))
     ids = core.active_ids()
     reports = {i: Versions.of({j: int(rng.integers(0, 4)) for j in range(6)}) for i in ids}
-    r = core.step(ids, {}, _controls(core, ids, reports.__getitem__))
+    r = core.step(ids, _controls(core, ids, reports.__getitem__))
     for i in ids:
         inbox = core.take_inbox(i)
         expect = [j for j in ids if j != i and float(core.manifold.dist(r.x[i], r.x[j])) <= comm_range]
@@ -161,7 +161,7 @@ def test_a_control_not_to_relay_feeds_the_mirror_only():
     led.record(np.array([3, 5]), np.array([0.01, 0.02]))
     d = led.delta_for(None)
     late = Control(np.zeros(core.n), d, deltas.wire_delta(d), led.held(), relay=False)
-    r = core.step([0, 1], {}, {0: late, **_controls(core, [1])})
+    r = core.step([0, 1], {0: late, **_controls(core, [1])})
     np.testing.assert_array_equal(core.bodies[0].consumed, led.consumed(0))
     assert r.coverage > 0
     assert core.bodies[1].inbox.heard == [] and core.bodies[0].inbox.heard == [1]

@@ -236,11 +236,11 @@ def test_each_on_time_control_records_its_latency_into_the_journal(world):
         world._handle(("alive", keys.alive_key(SW, i), True))
     world.journal = world_module.JournalWriter(world.run_dir, world_module.header_record(world.core, SW, "lockstep"))
     world.t_start = 0.0
-    ids, inboxes = world._begin_tick(final=False)
+    ids = world._begin_tick(final=False)
     assert ids == [0, 1] and len(world.publishers[0].sent) == 1 and set(world._sent_at) == {0, 1}
     world._handle(("control", keys.control_key(SW, 0), _control_payload(0, 0), world._sent_at[0] + 0.025))
     assert world.latency == {0: pytest.approx(0.025)}
-    result = world.core.step(ids, inboxes, dict(world.controls))
+    result = world.core.step(ids, dict(world.controls))
     world._record(result)
     world.journal.close()
     lat = assemble(read_journal(world.run_dir))["control_latency"]
@@ -325,7 +325,7 @@ def test_the_world_runs_ticks_without_scipy_matplotlib_or_pot():
         "core = WorldCore(small('paper', agents=3, samples=50, steps=3))\n"
         "ids = [core.place(i).id for i in range(3)]\n"
         "for i in ids: core.bodies[i].set_up = core.bodies[i].alive = True\n"
-        "for k in range(3): core.step(core.active_ids(), {i: core.take_inbox(i) for i in core.active_ids()}, {})\n"
+        "for k in range(3): core.step(core.active_ids(), {})\n"
         "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'matplotlib', 'ot'}))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
