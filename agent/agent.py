@@ -118,6 +118,7 @@ class AgentCore:
                 agent_id, self.manifold, target, setup.alpha, scenario.dt, scenario.horizon, scenario.w_f,
                 setup.capacity,
             )  # fmt: skip
+            self.controller.incoming(setup.own_row(samples.shape[0]))  # its own past, as the world holds it
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"setup: {exc}") from None
         self.n = self.manifold.ambient_dim
@@ -180,7 +181,7 @@ class AgentCore:
         if state.tick > 0:
             c.consume(state.x, check=False)
         u = np.zeros(self.n) if state.final else c.plan(state.x, state.v, check=False).u
-        out = self.control_payload(state.tick, u, c.outgoing(state.since), bool(state.final))
+        out = self.control_payload(state.tick, u, c.outgoing(state.since, state.kept), bool(state.final))
         if self.key is not None:
             out = messages.encode_signed(out, "control", self.swarm, self.agent_id, self.key)
         return out, state.final
@@ -255,7 +256,11 @@ class AgentProcess:
             before = core.rejected
             control, final = core.handle(sample.payload.to_bytes())
             if control is not None:
-                self._pub.put(control)
+                if len(control) > messages.MAX_PAYLOAD:
+                    self.log(f"not sent: the control of tick {core.last_tick} is {len(control)} bytes, above the "
+                             f"{messages.MAX_PAYLOAD}-byte limit")  # fmt: skip
+                else:
+                    self._pub.put(control)
                 if final:
                     self._final_tick = core.last_tick
                     self.wake.set()
@@ -322,7 +327,8 @@ class AgentProcess:
             self.wake.wait(0.2)
             self.wake.clear()
             if self._final_tick is not None:
-                self.log(f"final tick {self._final_tick}: done (cpu {time.process_time():.2f} s)")
+                own = float(core.controller.ledger.consumed(self.agent_id).sum())
+                self.log(f"final tick {self._final_tick}: done (cpu {time.process_time():.2f} s, consumed {own!r})")
                 return EXIT_OK
             with self._lock:
                 changes, self._world = self._world, []

@@ -18,7 +18,7 @@ agent-tick of each phase:
 
 beside the inbox's parts (mean and most) and entries (mean), and the state
 payload's size (median, mean, largest): relayed rows make a few ticks'
-states much larger than the rest.
+states much larger than the rest; and the control payload's mean size.
 
 ``--evict MB`` writes that much memory between two agents' turns, so each
 agent starts with cold caches, as in a swarm of processes sharing the
@@ -63,7 +63,7 @@ def handle_timed(core: Any, payload: bytes, spent: dict[str, float], clock: Call
     t3 = clock()
     u = np.zeros(core.n) if state.final else c.plan(state.x, state.v, check=False).u
     t4 = clock()
-    delta = c.outgoing(state.since)
+    delta = c.outgoing(state.since, state.kept)
     t5 = clock()
     out = core.control_payload(state.tick, u, delta, bool(state.final))
     t6 = clock()
@@ -97,16 +97,17 @@ def replay(
     parts: list[int] = []
     entries: list[int] = []
     sizes: list[int] = []
+    control_sizes: list[int] = []
     controls_out: list[bytes] = []
     for k in range(steps + 1):
         final = k >= steps
         ids = world.active_ids()
-        inboxes = {i: world.take_inbox(i) for i in ids}
+        inboxes = world.open_tick(ids)
         controls = {}
         for i in ids:
             body, inbox = world.bodies[i], inboxes[i]
             payload = messages.encode_state(
-                SWARM, i, k, k * world.dt, body.x, body.v, final, inbox.heard, inbox.since, inbox.delta
+                SWARM, i, k, k * world.dt, body.x, body.v, final, inbox.heard, inbox.since, inbox.delta, inbox.kept
             )
             if scratch is not None:
                 scratch[::8] += 1.0  # one write per cache line
@@ -122,6 +123,7 @@ def replay(
             parts.append(len(inbox.delta.parts) // 40)  # 5 int64 per part
             entries.append(len(inbox.delta.idx) // 8)
             sizes.append(len(payload))
+            control_sizes.append(len(out))
         world.step(ids, controls, set(), final=final)
     turns = len(sizes)
     per_us = {name: 1e6 * spent[name] / turns for name in PHASES}
@@ -138,6 +140,7 @@ def replay(
         "state_bytes": float(np.mean(sizes)),
         "state_bytes_p50": float(np.median(sizes)),
         "state_bytes_max": int(np.max(sizes)),
+        "control_bytes": float(np.mean(control_sizes)),
     }
     return figures, controls_out
 
@@ -148,13 +151,14 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     lines = [
         f"CPU us per agent-tick, by phase ({rows[0]['ticks'] - 1} ticks, {rows[0]['samples']} samples, "
         f"evict {rows[0]['evict_mb']:g} MB between agents)",
-        f"  agents  {head}     total   inbox parts (max) / entries   state bytes p50 / mean / max",
+        f"  agents  {head}     total   inbox parts (max) / entries   state bytes p50 / mean / max   control bytes",
     ]
     for r in rows:
         cells = "  ".join(f"{r['phase_us'][p]:8.1f}" for p in PHASES)
         lines.append(
             f"  {r['agents']:>6}  {cells}  {r['handle_us']:8.1f}   {r['inbox_parts']:8.1f} ({r['inbox_parts_max']})"
             f" / {r['inbox_entries']:.1f}   {r['state_bytes_p50']:.0f} / {r['state_bytes']:.0f} / {r['state_bytes_max']}"
+            f"   {r['control_bytes']:.0f}"
         )
     return "\n".join(lines)
 

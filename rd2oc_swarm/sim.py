@@ -36,7 +36,7 @@ import numpy as np
 
 from .control.controller import AgentController
 from .control.rd2oc import alpha_for, update
-from .coverage.delta import Delta, ReportTable, Versions, join
+from .coverage.delta import Delta, ReportTable, join
 from .coverage.progress import coverage_progress
 from .coverage.targets import (
     Target,
@@ -154,12 +154,12 @@ def neighbours(manifold: Manifold, x: np.ndarray, comm_range: float) -> np.ndarr
 class Radio:
     """Stage C's exchange in process: who sent what, and what each agent hears next tick.
 
-    Each tick every agent sends :meth:`AgentController.outgoing` against the
-    least versions its senders of the previous tick reported, with its
-    :meth:`AgentController.held` as its own report; an agent hears, at the
-    next tick, the deltas of the agents within range now, joined into one
-    inbox (in increasing sender id). The world process does the same over
-    the network (:mod:`world.core`).
+    Each tick, every agent sends :meth:`AgentController.outgoing` against the
+    least versions reported, at the previous tick, by the agents within range
+    now (those that will hear it), with its :meth:`AgentController.held` as
+    its own report; an agent hears, at the next tick, the deltas of the
+    agents within range now, joined into one inbox (in increasing sender
+    id). The world process does the same over the network (:mod:`world.core`).
 
     Parameters
     ----------
@@ -168,22 +168,24 @@ class Radio:
 
     def __init__(self, n_agents: int) -> None:
         self.inboxes: list[Delta] = [Delta.empty()] * n_agents
-        self.since: list[Versions | None] = [None] * n_agents
         self.reports = ReportTable()
-        self._out: list[Delta] = []
 
-    def send(self, controllers: list[AgentController]) -> list[Delta]:
-        """Every agent's delta for this tick (its report noted)."""
-        self._out = [c.outgoing(self.since[i]) for i, c in enumerate(controllers)]
+    def exchange(self, controllers: list[AgentController], heard: np.ndarray) -> list[Delta]:
+        """Every agent's delta for this tick, and each one's inbox for the next (``heard[i, j]``: j hears i).
+
+        Parameters
+        ----------
+        controllers : list of AgentController
+        heard : ndarray of bool, shape=[m, m]
+            Symmetric: who is within range of whom now.
+        """
+        listeners = [np.flatnonzero(row).tolist() for row in heard]
+        since = [self.reports.least(s) if s else None for s in listeners]
+        out = [c.outgoing(since[i]) for i, c in enumerate(controllers)]
         for i, c in enumerate(controllers):
             self.reports.set(i, c.held())
-        return self._out
-
-    def deliver(self, heard: np.ndarray) -> None:
-        """What each agent hears next tick: the deltas of the agents it hears now (``heard[i, j]``)."""
-        senders = [np.flatnonzero(row).tolist() for row in heard]
-        self.inboxes = [join([self._out[j] for j in s]) for s in senders]
-        self.since = [self.reports.least(s) if s else None for s in senders]
+        self.inboxes = [join([out[j] for j in s]) for s in listeners]
+        return out
 
 
 def make_controllers(scenario: Scenario, manifold: Manifold, target: Target) -> list[AgentController]:
@@ -276,9 +278,8 @@ def run(scenario: Scenario, progress: Callable[[int, int], None] | None = None) 
         if k == steps or all(c.done for c in controllers):
             break
         u = np.stack([c.plan(x[i], v[i], check=False).u for i, c in enumerate(controllers)])
-        outgoing = radio.send(controllers)
+        outgoing = radio.exchange(controllers, neighbours(manifold, x, scenario.comm_range))
         delta_entries[k] = np.mean([d.n_entries for d in outgoing])
-        radio.deliver(neighbours(manifold, x, scenario.comm_range))
         x, v = update(manifold, x, v, u, scenario.dt)
         positions[k + 1], velocities[k + 1], controls[k] = x, v, u
         if progress is not None:

@@ -15,6 +15,7 @@ from rd2oc_swarm.runtime.processes import LIFELINE_SIGNAL, die_with_parent
 from rd2oc_swarm.wire import auth, bus, keys
 from rd2oc_swarm.wire.bus import NO_SHM
 
+from .faults import Drops
 from .world import World
 
 
@@ -104,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             zenoh_config=args.zenoh_config, zenoh_set=user_set, tick_timeout=args.tick_timeout,
             start_timeout=args.start_timeout, idle_timeout=args.idle_timeout, figure=not args.no_plot,
             spawn_agents=not args.no_spawn, keyring=keyring,
-            use_finalizer=True,
+            use_finalizer=True, drops=Drops.from_env(os.environ),
         )  # fmt: skip
     except (Rd2ocError, ValueError) as exc:
         print(f"rd2oc-world: error: {exc}", file=sys.stderr)

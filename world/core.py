@@ -36,9 +36,11 @@ Relaying
 As :class:`rd2oc_swarm.sim.Radio` does in process: the deltas of the agents
 within range of ``i`` at tick ``k`` go to ``i`` at tick ``k + 1``, joined in
 increasing sender id (as the bytes they arrived in: the world never
-re-encodes a delta), with the least of those senders' reports
-(:class:`~rd2oc_swarm.coverage.delta.ReportTable`), which ``i`` builds its
-next delta against.
+re-encodes a delta). ``i``'s state of tick ``k`` carries the least of the
+latest reports of the agents in range of ``i`` at ``x_k``
+(:class:`~rd2oc_swarm.coverage.delta.ReportTable`), those that will hear the
+delta ``i`` builds against it, and ``kept``, the version of ``i``'s own row
+its mirror holds, so that a delta the world did not get is sent again.
 
 Agents that join later
 ----------------------
@@ -59,7 +61,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rd2oc_swarm.control.rd2oc import alpha_for, update
-from rd2oc_swarm.coverage.delta import Delta, ReportTable, Versions
+from rd2oc_swarm.coverage.delta import COMPLETE, SINCE, Delta, ReportTable, Versions, frozen
 from rd2oc_swarm.coverage.progress import coverage_progress
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import Scenario
@@ -87,15 +89,20 @@ class Inbox:
     delta : WireDelta
         Their deltas joined, as they arrived.
     since : Versions or None
-        The least of their reports (None: no sender).
+        The least of the reports of the agents in range at the state's tick,
+        which will hear the agent's next delta (None: none in range; set by
+        :meth:`WorldCore.open_tick`).
+    kept : int
+        The version of the agent's own row the world's mirror holds.
     """
 
     heard: list[int]
     delta: WireDelta
-    since: Versions | None
+    since: Versions | None = None
+    kept: int = 0
 
 
-NOTHING_HEARD = Inbox([], EMPTY_DELTA, None)
+NOTHING_HEARD = Inbox([], EMPTY_DELTA)
 
 
 @dataclass
@@ -112,6 +119,10 @@ class Body:
     consumed : ndarray, shape=[N]
         The world's mirror of the agent's own ledger row: mass it consumed
         from each sample, in the target's weight unit (see the module docstring).
+    stamps : ndarray of int64, shape=[N]
+        The agent's version at which each entry of the mirror last grew (0: none).
+    kept : int
+        The mirror holds every version of the agent's row up to this one.
     set_up : bool
         The agent asked for its setup (its process exists, or did).
     alive : bool
@@ -142,6 +153,8 @@ class Body:
     alpha: float
     capacity: int
     consumed: np.ndarray
+    stamps: np.ndarray
+    kept: int = 0
     set_up: bool = False
     alive: bool = False
     joined_at: int | None = None
@@ -161,14 +174,39 @@ class Body:
 
 
 def mirror_own_row(body: Body, delta: Delta) -> None:
-    """Write the entries of ``body``'s own row that ``delta`` carries into ``body.consumed``.
+    """Merge the part of ``body``'s own row that ``delta`` carries into the mirror (``consumed``, ``stamps``, ``kept``).
 
-    The largest value per sample is kept: a late delta carrying older
-    values changes nothing.
+    Per sample the larger ``(value, stamp)`` is kept, as a ledger does: a
+    late delta carrying older values changes nothing. ``kept`` advances
+    only over a part that starts at or below it (no version is skipped).
     """
-    idx, values = delta.entries_of(body.id)
+    part = delta.part_of(body.id)
+    if part is None:
+        return
+    row, idx, values, stamps = part
     if idx.shape[0]:
-        body.consumed[idx] = np.maximum(body.consumed[idx], values)
+        cur = body.consumed[idx]
+        better = (values > cur) | ((values == cur) & (stamps > body.stamps[idx]))
+        body.consumed[idx[better]] = values[better]
+        body.stamps[idx[better]] = stamps[better]
+    if int(row[SINCE]) <= body.kept:
+        body.kept = max(body.kept, int(row[COMPLETE]))
+
+
+def mirrored_row(body: Body) -> Delta:
+    """The mirror of ``body``'s own row as a delta: one part from version 0 (empty if it consumed nothing).
+
+    The world's setup reply carries it: an agent started again under its id
+    begins from it, so it neither consumes its own past again nor reuses a
+    version. The part claims every version up to the highest stamp held: a
+    version the mirror lacks below it was never delivered, and now never will be.
+    """
+    idx = np.flatnonzero(body.stamps > 0)
+    top = max(body.kept, int(body.stamps.max(initial=0)))
+    if top == 0:
+        return Delta.empty()
+    parts = np.array([[body.id, top, 0, top, idx.shape[0]]], dtype=np.int64)
+    return Delta(frozen(parts), frozen(idx.astype(np.int64)), frozen(body.consumed[idx]), frozen(body.stamps[idx]))
 
 
 @dataclass
@@ -270,6 +308,7 @@ class WorldCore:
         self.tick = 0
         self.team_belief = self.beta0.copy()
         self.reports = ReportTable()
+        self._heard: tuple[int, list[int], np.ndarray] | None = None  # (tick, ids, in range at x_k), of open_tick
 
     # ------------------------------------------------------------- bodies
     def _body(self, i: int, x: np.ndarray, v: np.ndarray, alpha: float, capacity: int) -> Body:
@@ -280,6 +319,7 @@ class WorldCore:
             float(alpha),
             int(capacity),
             np.zeros_like(self.beta0),
+            np.zeros(self.beta0.shape, dtype=np.int64),
         )
 
     def late_alpha(self) -> tuple[float, int]:
@@ -335,12 +375,48 @@ class WorldCore:
         """Ids that take part in the next tick, increasing."""
         return sorted(i for i, b in self.bodies.items() if b.active)
 
+    def own_row(self, agent_id: int) -> Delta:
+        """:func:`mirrored_row` of agent ``agent_id`` (empty for an id this run does not know)."""
+        body = self.bodies.get(agent_id)
+        return Delta.empty() if body is None else mirrored_row(body)
+
+    def forget_report(self, agent_id: int) -> None:
+        """A new process under ``agent_id`` holds only what its setup gave it: its old report no longer holds."""
+        self.reports.drop(agent_id)
+
     # ------------------------------------------------------------- ticks
-    def take_inbox(self, agent_id: int) -> Inbox:
-        """What to send with agent ``agent_id``'s next state (emptied)."""
-        body = self.bodies[agent_id]
-        inbox, body.inbox = body.inbox, NOTHING_HEARD
-        return inbox
+    def open_tick(self, ids: list[int]) -> dict[int, Inbox]:
+        """What goes with each state of this tick: the inbox (emptied from the body), ``since`` and ``kept``.
+
+        ``since`` is the least of the latest reports of the agents of ``ids``
+        in range of the agent at ``x_k`` (an agent that has not reported holds
+        nothing): those are the agents that will hear its delta.
+        :meth:`step` routes with the same ranges.
+
+        Parameters
+        ----------
+        ids : list of int
+            The agents sent a state this tick, increasing.
+        """
+        x = np.array([self.bodies[i].x for i in ids]).reshape(len(ids), self.n)
+        heard = neighbours(self.manifold, x, self.scenario.comm_range) if ids else np.zeros((0, 0), dtype=bool)
+        self._heard = (self.tick, list(ids), heard)
+        out = {}
+        for r, i in enumerate(ids):
+            body = self.bodies[i]
+            inbox, body.inbox = body.inbox, NOTHING_HEARD
+            listeners = [ids[j] for j in np.flatnonzero(heard[r]).tolist()]
+            since = self.reports.least(listeners) if listeners else None
+            out[i] = Inbox(inbox.heard, inbox.delta, since, body.kept)
+        return out
+
+    def _in_range(self, ids: list[int], moving: list[int], x: np.ndarray) -> np.ndarray:
+        """Who is in range of whom among ``moving`` (rows of ``ids``), as :meth:`open_tick` found it."""
+        cached = self._heard
+        if cached is not None and cached[0] == self.tick and cached[1] == ids:
+            mv = np.array(moving, dtype=np.intp)
+            return cached[2][np.ix_(mv, mv)]
+        return neighbours(self.manifold, x[np.array(moving, dtype=np.intp)], self.scenario.comm_range)
 
     def step(
         self,
@@ -394,7 +470,7 @@ class WorldCore:
         heard_pairs = np.zeros((0, 2), dtype=np.int64)
         if not final and moving:
             mv = np.array(moving, dtype=np.intp)
-            heard = neighbours(m, x[mv], self.scenario.comm_range)
+            heard = self._in_range(ids, moving, x)
             mv_ids = [ids[a] for a in moving]
             relayed = [
                 c if c is not None and c.wire is not None and c.relay else None
@@ -407,9 +483,7 @@ class WorldCore:
                 senders = [s for s in np.flatnonzero(heard[r]).tolist() if relayed[s] is not None]
                 if senders:
                     heard_ids = [mv_ids[s] for s in senders]
-                    self.bodies[i].inbox = Inbox(
-                        heard_ids, join_wire([relayed[s].wire for s in senders]), self.reports.least(heard_ids)
-                    )
+                    self.bodies[i].inbox = Inbox(heard_ids, join_wire([relayed[s].wire for s in senders]))
             ii, jj = np.nonzero(np.triu(heard, k=1))
             id_of = np.array(mv_ids, dtype=np.int64)
             heard_pairs = np.stack([id_of[ii], id_of[jj]], axis=1)

@@ -35,6 +35,7 @@ class Queries:
         if body is not None and body.killed:
             raise ConfigError(f"agent {agent_id} was killed in this run; use another id")
         body = self.core.place(agent_id)
+        self.core.forget_report(agent_id)
         if not body.set_up:
             body.set_up = True
             self.tick_events.append({"event": "setup", "id": agent_id})
@@ -49,6 +50,7 @@ class Queries:
             body.alpha,
             body.capacity,
             self.core.tick,
+            self.core.own_row(agent_id),
         )
         return self._sign(messages.encode(msg), "setup", agent_id)
 

@@ -80,6 +80,7 @@ from rd2oc_swarm.scenario import Scenario
 from rd2oc_swarm.wire import auth, bus, keys, messages
 
 from .core import NOTHING_HEARD, Body, Control, Inbox, TickResult, WorldCore
+from .faults import Drops
 from .finalizer import Finalizer
 from .queries import Queries
 from .recorder import end_record, header_record, tick_record
@@ -146,6 +147,7 @@ class World(Queries):
         spawn_agents: bool = True,
         keyring: auth.Keyring | None = None,
         use_finalizer: bool = False,
+        drops: Drops | None = None,
     ) -> None:
         if mode not in messages.MODES:
             raise ConfigError(f"mode: expected one of {list(messages.MODES)}, got {mode!r}")
@@ -167,6 +169,7 @@ class World(Queries):
             raise ConfigError(f"keyring: made for swarm {keyring.swarm!r}, not {self.swarm!r}")
         self.keyring = keyring
         self.use_finalizer = use_finalizer
+        self.drops = drops
         self._finalizer: Finalizer | None = None
         self._key_files: list[Path] = []
         self.steps = scenario.steps
@@ -320,6 +323,8 @@ class World(Queries):
             "overruns": self.overruns,
             "world_pid": os.getpid(),
             "world_cpu_seconds": time.process_time(),
+            "consumed_by_agent": {str(b.id): float(b.consumed.sum()) for b in self.core.bodies.values() if b.set_up},
+            "dropped_messages": 0 if self.drops is None else self.drops.dropped,
         }
 
     def _write_end(self, reason: str, complete: bool) -> None:
@@ -351,6 +356,8 @@ class World(Queries):
 
     def _handle(self, ev: tuple) -> None:
         kind = ev[0]
+        if kind == "control" and self.drops is not None and self.phase == "running" and self.drops.drop():
+            return
         try:
             if kind == "control":
                 self._handle_control(ev[1], ev[2], ev[3] if len(ev) > 3 else None)  # (kind, key, payload, arrived)
@@ -527,7 +534,17 @@ class World(Queries):
 
     def _state_payload(self, body: Body, tick: int, inbox: Inbox, final: bool) -> bytes:
         payload = messages.encode_state(
-            self.swarm, body.id, tick, tick * self.core.dt, body.x, body.v, final, inbox.heard, inbox.since, inbox.delta
+            self.swarm,
+            body.id,
+            tick,
+            tick * self.core.dt,
+            body.x,
+            body.v,
+            final,
+            inbox.heard,
+            inbox.since,
+            inbox.delta,
+            inbox.kept,
         )
         return self._sign(payload, "state", body.id)
 
@@ -551,7 +568,7 @@ class World(Queries):
 
     def _begin_tick(self, final: bool) -> list[int]:
         ids = self.core.active_ids()
-        inboxes = {i: self.core.take_inbox(i) for i in ids}
+        inboxes = self.core.open_tick(ids)
         self.awaiting = set(ids)
         self.controls = {}
         self.left = set()
@@ -563,16 +580,26 @@ class World(Queries):
         if self.mode == "lockstep":
             # each state goes out as soon as it is made: the first agents work while the world makes the others
             for i in ids:
-                self._publisher(i).put(self._state_payload(self.core.bodies[i], tick, inboxes[i], final))
+                self._send_state(i, self._state_payload(self.core.bodies[i], tick, inboxes[i], final), final)
                 sent_at[i] = time.monotonic()
         else:
             # realtime: every payload first, then the puts, so that every agent gets the same share of the tick
             # (agents woken early would take the CPU from the world still making the others' states)
             payloads = [self._state_payload(self.core.bodies[i], tick, inboxes[i], final) for i in ids]
             for i, payload in zip(ids, payloads):
-                self._publisher(i).put(payload)
+                self._send_state(i, payload, final)
                 sent_at[i] = time.monotonic()
         return ids
+
+    def _send_state(self, agent_id: int, payload: bytes, final: bool) -> None:
+        """Publish a state, unless it is too large for any decoder (logged) or the test hook drops it."""
+        if len(payload) > messages.MAX_PAYLOAD:
+            self.log(f"not sent: the state of tick {self.core.tick} for agent {agent_id} is {len(payload)} bytes, "
+                     f"above the {messages.MAX_PAYLOAD}-byte limit")  # fmt: skip
+            return
+        if self.drops is not None and not final and self.drops.drop():
+            return
+        self._publisher(agent_id).put(payload)
 
     def _record(self, result: TickResult) -> None:
         assert self.journal is not None

@@ -173,17 +173,21 @@ class AgentController:
         return float(np.array(pi).sum())
 
     # -------------------------------------------------------------- Stage C
-    def outgoing(self, since: Versions | None) -> Delta:
+    def outgoing(self, since: Versions | None, kept: int | None = None) -> Delta:
         """The delta to broadcast (:meth:`Ledger.delta_for`).
 
         Parameters
         ----------
         since : Versions or None
-            The least versions the agents heard last reported
-            (:func:`~rd2oc_swarm.coverage.delta.least_versions` of their
-            :meth:`held`); None when none was heard.
+            The least versions that the agents which will hear this delta
+            last reported (:func:`~rd2oc_swarm.coverage.delta.least_versions`
+            of their :meth:`held`; empty where one has not reported); None
+            when no agent will hear it.
+        kept : int or None
+            The version of this agent's own row the world holds (None: all
+            it was sent).
         """
-        return self._ledger.delta_for(since)
+        return self._ledger.delta_for(since, kept)
 
     def held(self) -> Versions:
         """What this agent's ledger holds of everyone: the report that goes with its delta."""

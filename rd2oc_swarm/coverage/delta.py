@@ -92,6 +92,9 @@ def least_versions(reports: Sequence[Versions]) -> Versions:
     return Versions(frozen(uniq[keep]), frozen(low[keep]))
 
 
+_NO_VERSIONS = Versions(frozen(_EMPTY_I.copy()), frozen(_EMPTY_I.copy()))
+
+
 class ReportTable:
     """The latest :class:`Versions` each of many agents reported, kept dense for :meth:`least`.
 
@@ -104,6 +107,7 @@ class ReportTable:
         self._cols = _EMPTY_I  # agent ids of the columns, increasing
         self._rows: dict[int, int] = {}
         self._table = np.zeros((0, 0), dtype=np.int64)
+        self._free: list[int] = []  # rows of dropped reports, for reuse
 
     def set(self, agent: int, held: Versions) -> None:
         """Agent ``agent``'s report, replacing its previous one."""
@@ -118,14 +122,28 @@ class ReportTable:
             self._cols, self._table = cols, table
             at = np.searchsorted(cols, held.ids)
         row = self._rows.get(agent)
+        if row is None and self._free:
+            row = self._rows[agent] = self._free.pop()
         if row is None:
             row = self._rows[agent] = self._table.shape[0]
             self._table = np.vstack([self._table, np.zeros((1, self._cols.shape[0]), dtype=np.int64)])
         self._table[row] = 0
         self._table[row, at] = held.versions
 
+    def drop(self, agent: int) -> None:
+        """Forget ``agent``'s report: until it reports again it holds nothing."""
+        row = self._rows.pop(agent, None)
+        if row is not None:
+            self._table[row] = 0
+            self._free.append(row)
+
     def least(self, agents: Sequence[int]) -> Versions:
-        """:func:`least_versions` of the reports of ``agents`` (each has reported; at least one)."""
+        """:func:`least_versions` of the reports of ``agents`` (at least one).
+
+        An agent that has not reported holds nothing: the result is then empty.
+        """
+        if any(a not in self._rows for a in agents):
+            return _NO_VERSIONS
         rows = [self._rows[a] for a in agents]
         low = self._table[rows[0]] if len(rows) == 1 else self._table[rows].min(axis=0)
         keep = np.flatnonzero(low > 0)
@@ -170,15 +188,20 @@ class Delta:
     def n_entries(self) -> int:
         return int(self.indices.shape[0])
 
-    def entries_of(self, agent: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(indices, values)`` of the first part for ``agent`` (empty arrays if it has none)."""
+    def part_of(self, agent: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The first part for ``agent``: its row of :attr:`parts` and its indices, values and stamps (None: none)."""
         at = np.flatnonzero(self.parts[:, AGENT] == agent)
         if not at.shape[0]:
-            return _EMPTY_I, np.zeros(0)
+            return None
         p = int(at[0])
         lo = int(self.parts[:p, COUNT].sum())
         hi = lo + int(self.parts[p, COUNT])
-        return self.indices[lo:hi], self.values[lo:hi]
+        return self.parts[p], self.indices[lo:hi], self.values[lo:hi], self.stamps[lo:hi]
+
+    def entries_of(self, agent: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(indices, values)`` of the first part for ``agent`` (empty arrays if it has none)."""
+        part = self.part_of(agent)
+        return (_EMPTY_I, np.zeros(0)) if part is None else (part[1], part[2])
 
 
 _EMPTY_DELTA = Delta(

@@ -27,9 +27,9 @@ deltas from the reported versions resend what is missing. The whole state --
 merged by union -- is a join semilattice, so any delivery order, duplicates
 and relays give the same state.
 
-An agent that restarts under the same id learns its own past entries from
-its neighbours like any other's, and continues its stamps above the highest
-one it has seen.
+An agent that restarts under the same id merges its own past row (in a
+swarm, the world's copy of it, from the setup reply) like any delta, and
+continues its stamps above the highest one it holds.
 
 Deltas
 ------
@@ -40,14 +40,17 @@ inbox; :meth:`Ledger.merge` takes either.
 Who gets what (the relay rule)
 ------------------------------
 :meth:`Ledger.delta_for` builds the delta to broadcast from the least
-versions the receivers reported (:func:`~rd2oc_swarm.coverage.delta.least_versions` of their
-:meth:`Ledger.held`): for this ledger's own row everything newer, for
-another agent's row only if this ledger already held a newer version at its
-previous call. The reports are one exchange old, so an agent that has just
-heard ``q`` would otherwise echo ``q``'s news to neighbours that heard it
-from ``q`` at the same time; waiting one exchange lets the reports show who
-really lacks it. News still crosses every hop, one exchange later per
-relaying hop.
+versions its receivers -- the agents in range now -- reported
+(:func:`~rd2oc_swarm.coverage.delta.least_versions` of their
+:meth:`Ledger.held`; a receiver that has not reported holds nothing): for
+this ledger's own row everything newer, for another agent's row only if
+this ledger already held a newer version at its previous call. The reports
+are one exchange old, so an agent that has just heard ``q`` would otherwise
+echo ``q``'s news to neighbours that heard it from ``q`` at the same time;
+waiting one exchange lets the reports show who really lacks it. So one
+exchange in range passes a receiver everything of the sender's own row and
+everything of the other rows the sender held at its previous exchange;
+docs/sharing.md states the guarantees across hops, losses and restarts.
 """
 
 from __future__ import annotations
@@ -379,20 +382,30 @@ class Ledger:
             frozen(self._stamps.reshape(-1)[flat]),
         )
 
-    def delta_for(self, since: Versions | None) -> Delta:
-        """The delta to broadcast to receivers that hold ``since`` (None: no receiver reported).
+    def delta_for(self, since: Versions | None, kept: int | None = None) -> Delta:
+        """The delta to broadcast to receivers that hold ``since`` (None: there is no receiver).
 
-        With ``since`` (the receivers' :func:`least_versions`): for this
-        ledger's own row, the entries newer than ``since``'s version of it;
-        for another agent's row, the same, but only if this ledger already
-        held a newer version of it at its previous call (the relay rule of
-        the module docstring). A receiver that merges it holds everything
-        this ledger holds of itself and of those rows.
+        With ``since`` (the receivers' :func:`least_versions`; empty for a
+        receiver that holds nothing): for this ledger's own row, the entries
+        newer than ``since``'s version of it; for another agent's row, the
+        same, but only if this ledger already held a newer version of it at
+        its previous call (the relay rule of the module docstring). A
+        receiver that merges it holds everything this ledger holds of itself,
+        and everything it held at its previous call of the other rows.
 
         With None: the entries of this ledger's own row newer than its own
-        version at the previous call (everything on the first call), so an
-        agent that heard no one still advertises its new consumption to
-        whoever is in range.
+        version at the previous call (everything on the first call), so that
+        a keeper of every agent's own row (a swarm's world) still sees its
+        new consumption.
+
+        Parameters
+        ----------
+        since : Versions or None
+        kept : int or None
+            The version of this ledger's own row that the keeper of that copy
+            holds: the own row's entries newer than it are always included, so
+            a delta the keeper lost is sent again (None: it holds everything
+            sent before).
 
         Every call remembers the versions held now, for the next one.
         """
@@ -409,6 +422,10 @@ class Ledger:
             given = self._since(since)
             s = np.where(before > given, given, NO_ENTRIES)  # the relay rule: another's row only if held newer before
             s[self._own] = given[self._own]
+        if kept is not None:
+            if kept < 0:
+                raise ValueError(f"kept: expected a version >= 0, got {kept}")
+            s[self._own] = min(int(s[self._own]), kept)
         out = self._delta(s)
         self._last_ids, self._last_prefix = self._ids, self._prefix[:n_rows].copy()
         return out

@@ -388,8 +388,7 @@ def closed_loop(
         plans = [c.plan(x[i], v[i], check=False) for i, c in enumerate(controllers)]
         u = control(manifold, x, v, plans, controllers, target)
         if share:
-            radio.send(controllers)
-            radio.deliver(sim.neighbours(manifold, x, scenario.comm_range))
+            radio.exchange(controllers, sim.neighbours(manifold, x, scenario.comm_range))
         x_next, v_next = move(manifold, x, v, u, scenario.dt)
         if on_step is not None:
             on_step(k, x, v, plans, x_next, target)

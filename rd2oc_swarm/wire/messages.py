@@ -34,7 +34,7 @@ import msgspec
 import numpy as np
 from msgspec import Meta, Struct
 
-from ..coverage.delta import Delta, Versions
+from ..coverage.delta import AGENT, MAX_VERSION, SINCE, Delta, Versions
 from ..errors import ProtocolError
 from . import auth
 from .deltas import (
@@ -54,7 +54,7 @@ from .deltas import (
 from .keys import MAX_AGENT_ID
 
 #: Version of the message schema this module reads and writes.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 #: Largest payload a decoder accepts, bytes.
 MAX_PAYLOAD = 64 * 2**20
 #: Largest ambient dimension ``n`` of a position or vector.
@@ -80,6 +80,7 @@ PHASES = ("waiting", "running", "finishing", "finished")
 Swarm = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 AgentId = Annotated[int, Meta(ge=0, le=MAX_AGENT_ID)]
 Tick = Annotated[int, Meta(ge=0, le=MAX_TICK)]
+Version = Annotated[int, Meta(ge=0, le=MAX_VERSION)]
 Count = Annotated[int, Meta(ge=0, le=MAX_COUNT)]
 Pid = Annotated[int, Meta(ge=0, le=MAX_PID)]
 Amount = Annotated[float, Meta(ge=0.0, le=sys.float_info.max)]  # finite: NaN and inf fail
@@ -109,8 +110,10 @@ class StateMsg(_Message, kw_only=True, frozen=True):
     ``x``, ``v``: the agent's position and velocity at ``t`` (float64, ``n``
     each; ambient coordinates, length unit and length unit / s). ``heard``:
     the senders (int64, increasing) whose deltas of the previous tick
-    ``inbox`` joins; ``since``: the least versions they reported. ``final``:
-    the last state of the run (or of this agent: killed).
+    ``inbox`` joins; ``since``: the least versions reported by the agents in
+    range now, which will hear this tick's delta (absent: none in range);
+    ``kept``: the version of the agent's own ledger row the world holds.
+    ``final``: the last state of the run (or of this agent: killed).
     """
 
     id: AgentId
@@ -120,7 +123,8 @@ class StateMsg(_Message, kw_only=True, frozen=True):
     v: bytes
     final: bool = False
     heard: bytes = b""
-    since: WireVersions = WireVersions()
+    since: WireVersions | None = None
+    kept: Version = 0
     inbox: WireDelta = EMPTY_DELTA
 
 
@@ -156,6 +160,7 @@ class State:
     final: bool
     heard: np.ndarray
     since: Versions | None
+    kept: int
     inbox: Delta
 
 
@@ -242,12 +247,13 @@ def encode_state(
     heard: Sequence[int],
     since: Versions | None,
     inbox: WireDelta,
+    kept: int = 0,
 ) -> bytes:
     """A state's payload from the world's own fields (valid by construction: not checked)."""
     return _ENCODER.encode(StateMsg(
         swarm=swarm, id=agent_id, tick=tick, t=t, x=x.astype(_F8, copy=False).tobytes(),
         v=v.astype(_F8, copy=False).tobytes(), final=final, heard=np.asarray(heard, dtype=_I8).tobytes(),
-        since=wire_versions(since), inbox=inbox,
+        since=None if since is None else wire_versions(since), kept=kept, inbox=inbox,
     ))  # fmt: skip
 
 
@@ -263,10 +269,10 @@ def decode_state(payload: bytes, swarm: str, agent_id: int | None, n: int, n_sam
     heard = _ints(msg.heard, "state.heard")
     if heard.shape[0] and (heard[0] < 0 or heard[-1] > MAX_AGENT_ID or not (heard[1:] > heard[:-1]).all()):
         raise ProtocolError(f"state.heard: expected strictly increasing agent ids in [0, {MAX_AGENT_ID}]")
-    since = versions_from_wire(msg.since, "state.since")  # checked even when unused: no malformed field passes
+    since = None if msg.since is None else versions_from_wire(msg.since, "state.since")
     return State(
         id=msg.id, tick=msg.tick, t=msg.t, x=_floats(msg.x, "state.x", n), v=_floats(msg.v, "state.v", n),
-        final=msg.final, heard=heard, since=since if heard.shape[0] else None,
+        final=msg.final, heard=heard, since=since, kept=msg.kept,
         inbox=delta_from_wire(msg.inbox, n_samples, one_sender=False, name="state.inbox"),
     )  # fmt: skip
 
@@ -322,7 +328,10 @@ class SetupMsg(_Message, kw_only=True, frozen=True):
     it with :func:`~rd2oc_swarm.scenario.parse_scenario`); ``samples``:
     float64, ``N x n`` row-major (ambient points, length unit); ``beta0``:
     float64, ``N`` initial weights; ``alpha``: mass per step; ``capacity``:
-    consumption steps; ``tick``: the tick the agent joins at.
+    consumption steps; ``tick``: the tick the agent joins at; ``row``: the
+    agent's own ledger row as the world holds it (a delta of one part for
+    ``id`` from version 0, or empty), which an agent started again under its
+    id begins from.
     """
 
     id: AgentId
@@ -333,6 +342,7 @@ class SetupMsg(_Message, kw_only=True, frozen=True):
     alpha: Amount
     capacity: Annotated[int, Meta(ge=0, le=MAX_TICK)]
     tick: Tick = 0
+    row: WireDelta = EMPTY_DELTA
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """``(samples, beta0)``: shape=[N, n] and [N], validated.
@@ -352,6 +362,23 @@ class SetupMsg(_Message, kw_only=True, frozen=True):
             raise ProtocolError(f"setup.beta0: expected weights >= 0, got {float(beta0.min())!r}")
         return samples, beta0
 
+    def own_row(self, n_samples: int) -> Delta:
+        """:attr:`row` as a delta, validated: at most one part, for agent :attr:`id`, from version 0.
+
+        Raises
+        ------
+        ProtocolError
+        """
+        row = delta_from_wire(self.row, n_samples, one_sender=True, name="setup.row")
+        if row.n_parts > 1:
+            raise ProtocolError(f"setup.row: expected at most one part, got {row.n_parts}")
+        if row.n_parts and (int(row.parts[0, AGENT]) != self.id or int(row.parts[0, SINCE]) != 0):
+            raise ProtocolError(
+                f"setup.row.parts[0]: expected agent {self.id} from version 0, got agent {int(row.parts[0, AGENT])} "
+                f"from version {int(row.parts[0, SINCE])}"
+            )
+        return row
+
 
 def setup_message(
     swarm: str,
@@ -362,12 +389,13 @@ def setup_message(
     alpha: float,
     capacity: int,
     tick: int,
+    row: Delta | None = None,
 ) -> SetupMsg:
-    """The world's setup reply for ``agent_id``."""
+    """The world's setup reply for ``agent_id`` (``row``: its own ledger row as the world holds it)."""
     return SetupMsg(swarm=swarm, id=agent_id, scenario=dict(scenario), n=int(samples.shape[1]),
                     samples=np.ascontiguousarray(samples, dtype=_F8).tobytes(),
                     beta0=np.ascontiguousarray(beta0, dtype=_F8).tobytes(), alpha=alpha, capacity=capacity,
-                    tick=tick)  # fmt: skip
+                    tick=tick, row=EMPTY_DELTA if row is None else wire_delta(row))  # fmt: skip
 
 
 def _plain(value: object, name: str, depth: int = 0) -> None:
@@ -398,7 +426,7 @@ def decode_setup(payload: bytes, swarm: str, agent_id: int | None) -> SetupMsg:
     msg = _decode(payload, SetupMsg, "setup", swarm)
     _expect_id("setup", msg.id, agent_id)
     _plain(msg.scenario, "setup.scenario")
-    msg.arrays()
+    msg.own_row(msg.arrays()[1].shape[0])
     return msg
 
 

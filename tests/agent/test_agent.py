@@ -158,8 +158,8 @@ def test_the_inbox_is_merged_and_the_delta_built_against_the_states_since(world)
 
     other = _other_ledger(world)
     sent = other.delta_for(None)
-    since = Versions.of({0: 1, 1: 1})  # what the senders hold: agent 0's version 1 included
-    inbox = Inbox([1], deltas.wire_delta(sent), since)
+    since = Versions.of({0: 1, 1: 1})  # what those in range hold: agent 0's version 1 included
+    inbox = Inbox([1], deltas.wire_delta(sent), since, kept=1)
     control, _ = agent.handle(state_payload(_at(world, 2), 0, inbox))
     c = decode_reply(world, 0, control)
     np.testing.assert_array_equal(agent.controller.ledger.consumed(1), other.consumed(1))  # merged
@@ -169,6 +169,10 @@ def test_the_inbox_is_merged_and_the_delta_built_against_the_states_since(world)
     assert c.delta.parts[:, AGENT].tolist() == [0]
     assert c.delta.parts[0, SINCE] == 1 and c.delta.parts[0, COMPLETE] == 2
     assert c.held.as_dict() == {0: 2, 1: 1}
+    # the world lost that control (its mirror still holds version 1): the agent sends version 2 again
+    lost = Inbox([], deltas.EMPTY_DELTA, Versions.of({0: 2, 1: 1}), kept=1)
+    c3 = decode_reply(world, 0, agent.handle(state_payload(_at(world, 3), 0, lost))[0])
+    assert c3.delta.parts[:, AGENT].tolist() == [0] and c3.delta.parts[0, SINCE] == 1
 
 
 def test_the_final_state_consumes_and_ends(world):

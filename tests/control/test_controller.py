@@ -235,16 +235,15 @@ def test_hard_searches_turn_the_carried_bounds_on_and_off(name, monkeypatch):
 
 
 # ------------------------------------------------------------------ Stage C
-def _exchange(ctls, since, heard):
-    """One exchange, as :class:`rd2oc_swarm.sim.Radio` makes it: each sends against ``since[i]`` (the least
-    reports of those it heard last), with its report; ``heard[i]``: whom ``i`` hears.
+def _exchange(radio, ctls, heard):
+    """One exchange through ``radio`` (a :class:`rd2oc_swarm.sim.Radio`); ``heard[i]``: who is in range of ``i``.
 
-    Returns the deltas sent, the inbox each gets and the ``since`` of its next send."""
-    out = [c.outgoing(since[i]) for i, c in enumerate(ctls)]
-    held = [c.held() for c in ctls]
-    inboxes = [join([out[j] for j in heard[i]]) for i in range(len(ctls))]
-    nxt = [least_versions([held[j] for j in heard[i]]) if heard[i] else None for i in range(len(ctls))]
-    return out, inboxes, nxt
+    Returns the deltas sent and the inbox each gets."""
+    in_range = np.zeros((len(ctls), len(ctls)), dtype=bool)
+    for i, js in enumerate(heard):
+        in_range[i, js] = True
+    out = radio.exchange(ctls, in_range)
+    return out, radio.inboxes
 
 
 def _rows(delta):
@@ -261,12 +260,9 @@ def test_a_neighbour_back_in_range_gets_what_it_missed():
         a.plan(x, np.zeros(3))
         a.consume(x)
         a.outgoing(None)
-    # b comes in range: the two hear each other; b's report shows it holds nothing of a
-    out, inboxes, since = _exchange([a, b], [None, None], [[1], [0]])
-    a.incoming(inboxes[0])
-    b.incoming(inboxes[1])
-    out, inboxes, _ = _exchange([a, b], since, [[1], [0]])
-    assert _rows(out[0]) == [0] and out[0].parts[0, SINCE] == 0  # everything a did, from version 0
+    # b comes in range for one exchange: it has reported nothing, so a sends everything it did, from version 0
+    out, inboxes = _exchange(Radio(2), [a, b], [[1], [0]])
+    assert _rows(out[0]) == [0] and out[0].parts[0, SINCE] == 0
     b.incoming(inboxes[1])
     np.testing.assert_array_equal(b.belief, a.belief)
     assert b.belief.sum() < 1.0 - 0.09
@@ -281,7 +277,8 @@ def test_two_controllers_exchanging_deltas_agree():
     x = target.samples[[0, 100]].copy()
     v = np.zeros((2, 3))
     sizes = []
-    inboxes, since = [Delta.empty()] * 2, [None, None]
+    radio = Radio(2)
+    inboxes = radio.inboxes
     for k in range(26):  # the simulator's tick order
         for i, c in enumerate(ctls):
             c.incoming(inboxes[i])
@@ -293,7 +290,7 @@ def test_two_controllers_exchanging_deltas_agree():
             if k > 0:
                 c.consume(x[i])
         u = np.stack([c.plan(x[i], v[i]).u for i, c in enumerate(ctls)])
-        out, inboxes, since = _exchange(ctls, since, [[1], [0]])
+        out, inboxes = _exchange(radio, ctls, [[1], [0]])
         sizes.append([d.n_entries for d in out])
         assert all(_rows(d) in ([i], []) for i, d in enumerate(out))  # its own row only: nothing echoed back
         x, v = update(m, x, v, u, 0.1)
@@ -356,13 +353,14 @@ def test_news_cross_each_hop_and_stop_once_every_neighbour_reports_them():
     x = target.samples[0]
     ctls[0].plan(x, np.zeros(3))
     ctls[0].consume(x)
-    inboxes, since = [Delta.empty()] * 3, [None] * 3
+    radio = Radio(3)
+    inboxes = radio.inboxes
     relayed, knows = [], []
     for _ in range(8):
         for i, c in enumerate(ctls):
             c.incoming(inboxes[i])
         knows.append([c.ledger.versions().get(0, 0) for c in ctls])
-        out, inboxes, since = _exchange(ctls, since, heard)
+        out, inboxes = _exchange(radio, ctls, heard)
         relayed.append([0 in _rows(d) for d in out])
     # the reports are one exchange old: 0 sends it until 1's report shows it (exchanges 0 and 1) ...
     assert [r[0] for r in relayed] == [True, True] + [False] * 6
@@ -448,14 +446,15 @@ def test_outgoing_parts_carry_the_versions_held_and_only_rows_with_entries():
     ctls = [AgentController(i, m, target, 0.02, 0.1, 5, 1.0, 20) for i in range(3)]
     x = target.samples[[0, 20, 40]]
     heard = [[1, 2], [0, 2], [0, 1]]
-    inboxes, since = [Delta.empty()] * 3, [None] * 3
+    radio = Radio(3)
+    inboxes = radio.inboxes
     for k in range(5):
         for i, c in enumerate(ctls):
             c.incoming(inboxes[i])
             if k > 0:
                 c.consume(x[i])
             c.plan(x[i], np.zeros(3))
-        out, inboxes, since = _exchange(ctls, since, heard)
+        out, inboxes = _exchange(radio, ctls, heard)
         for i, d in enumerate(out):
             held = ctls[i].ledger.versions()
             for q, version, _, complete, count in d.parts.tolist():
@@ -512,12 +511,20 @@ def test_the_radio_delivers_what_the_controllers_send_to_those_in_range():
         c.plan(target.samples[i], np.zeros(3))
         c.consume(target.samples[i])
     radio = Radio(3)
-    out = radio.send(ctls)
     heard = np.array([[False, True, False], [True, False, True], [False, True, False]])
-    radio.deliver(heard)
+    out = radio.exchange(ctls, heard)
+    assert [_rows(d) for d in out] == [[0], [1], [2]]  # nobody in range has reported: each sends all it did
     assert [_rows(d) for d in radio.inboxes] == [[1], [0, 2], [1]]
     for f in ("parts", "indices", "values", "stamps"):
         np.testing.assert_array_equal(getattr(radio.inboxes[1], f), getattr(join([out[0], out[2]]), f))
-    # the least of the senders' reports: an agent one sender does not hold (version 0) is left out
-    assert [s.as_dict() for s in radio.since] == [{1: 1}, {}, {1: 1}]
     assert [radio.reports.least([j]).as_dict() for j in range(3)] == [{0: 1}, {1: 1}, {2: 1}]
+    for i, c in enumerate(ctls):
+        c.incoming(radio.inboxes[i])
+    # the reports are one exchange old (made before these merges): 1 and 2 send their own rows again; 1 holds
+    # 0's row now but did not at its previous exchange, so it relays it one exchange later
+    heard[0, 1] = heard[1, 0] = False  # 0 leaves 1's range: it hears nobody, and nobody hears it
+    out = radio.exchange(ctls, heard)
+    assert [_rows(d) for d in out] == [[], [1], [2]]
+    out = radio.exchange(ctls, heard)
+    assert [_rows(d) for d in out] == [[], [0], []]  # 0's row, which 2's report lacks; 1 and 2 hold each other's
+    assert [_rows(d) for d in radio.inboxes] == [[], [], [0]]

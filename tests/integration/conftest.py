@@ -13,8 +13,8 @@ def launched(tmp_path):
     the test fails if one left processes that had to be killed."""
     made: list[Launched] = []
 
-    def start(*args: str) -> Launched:
-        sw = Launched(tmp_path, *args)
+    def start(*args: str, env: dict[str, str] | None = None) -> Launched:
+        sw = Launched(tmp_path, *args, env=env)
         made.append(sw)
         return sw
 

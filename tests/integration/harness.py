@@ -132,7 +132,7 @@ def wait_until(pred: Callable[[], Any], timeout: float, what: str, interval: flo
 class Launched:
     """``rd2oc-swarm launch`` as a child of the test, and a zenoh session to talk to it."""
 
-    def __init__(self, tmp_path: Path, *args: str) -> None:
+    def __init__(self, tmp_path: Path, *args: str, env: dict[str, str] | None = None) -> None:
         self.endpoint = free_tcp_endpoint()
         self.swarm = swarm_name()
         self.run_dir = tmp_path / "run"
@@ -151,7 +151,12 @@ class Launched:
             *args,
         ]
         self.proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, env=child_env()
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+            env={**child_env(), **(env or {})},
         )
         self.out = Lines(self.proc.stdout)
         self.err = Lines(self.proc.stderr)

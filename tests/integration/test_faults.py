@@ -1,8 +1,10 @@
-"""Faults that need their own set-up: garbage on every key, and the world killed under its agents."""
+"""Faults that need their own set-up: garbage on every key, lost messages, and the world killed under its agents."""
 
 from __future__ import annotations
 
 import contextlib
+import json
+import re
 import signal
 import time
 
@@ -27,6 +29,7 @@ from rd2oc_swarm.runtime.router import READY_PREFIX
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
 from rd2oc_swarm.wire import bus, deltas, keys, messages
+from world.faults import DROP_ENV, SEED_ENV
 
 from .harness import Launched, swarm_name, wait_until
 
@@ -248,3 +251,36 @@ def test_agents_exit_cleanly_when_the_world_is_killed_and_the_cut_run_plots(tmp_
     plot_trajectories(arrays, metrics, tmp_path / "cut.png")
     assert (tmp_path / "cut.png").stat().st_size > 0
     assert all(p.poll() is not None for p in procs)
+
+
+@pytest.mark.timeout(240)
+def test_lost_states_and_controls_delay_mass_but_lose_none(launched, tmp_path):
+    """A realtime run whose world drops a tenth of its states and controls (the test hook of world.faults):
+    at the end the world's account of what each agent consumed is the agent's own, and so the coverage."""
+    agents = 16
+    config = tmp_path / "sparse.toml"  # contacts come and go; some agents hear nobody for a while
+    config.write_text(
+        '[manifold]\nkind = "ellipsoid"\naxes = [3.0, 2.0, 1.5]\n[target]\nkind = "uniform"\nsamples = 400\n'
+        "[agents]\nstart = [3.0, 0.0, 0.0]\nspread = 0.6\ncapacity = 400\n[comm]\nrange = 0.3\n"
+    )
+    sw = launched(
+        "--config", str(config), "--realtime", "--agents", str(agents), "--steps", "60", "--no-plot",
+        env={DROP_ENV: "0.1", SEED_ENV: "7"},
+    )  # fmt: skip
+    assert sw.wait_exit(200) == 0, sw.err.text() + sw.logs()
+    metrics = json.loads((sw.run_dir / "metrics.json").read_text())
+    assert metrics["dropped_messages"] > 0.05 * agents * 60  # about a tenth of 2 x 16 x 60
+    assert metrics["misses"] > 0
+    own = {}
+    for i in range(agents):
+        text = (sw.run_dir / "logs" / f"agent-{i}.log").read_text()
+        found = re.search(r"final tick \d+: done \(cpu [\d.]+ s, consumed ([^)]+)\)", text)
+        assert found, text
+        own[str(i)] = float(found.group(1))
+    assert sum(own.values()) > 0.1
+    assert metrics["consumed_by_agent"] == own  # the same row, summed the same way: bit for bit
+    metrics_run, arrays = load_run(sw.run_dir)
+    beta0 = arrays["beta0"]
+    assert (
+        metrics["coverage_progress"] <= sum(own.values()) / float(beta0.sum()) + 1e-12
+    )  # mass taken twice counts once

@@ -24,7 +24,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from rd2oc_swarm.coverage import delta as L
-from rd2oc_swarm.coverage.delta import MAX_VERSION, Delta, Versions, check_delta
+from rd2oc_swarm.coverage.delta import AGENT, MAX_VERSION, SINCE, Delta, Versions, check_delta
 from rd2oc_swarm.coverage.ledger import Ledger
 from rd2oc_swarm.errors import ProtocolError
 from rd2oc_swarm.wire import deltas as D
@@ -196,7 +196,7 @@ def same_versions(a: Versions | None, b: Versions | None) -> bool:
 
 
 def canon_state(s: M.State) -> bytes:
-    return M.encode_state(SWARM, s.id, s.tick, s.t, s.x, s.v, s.final, s.heard, s.since, D.wire_delta(s.inbox))
+    return M.encode_state(SWARM, s.id, s.tick, s.t, s.x, s.v, s.final, s.heard, s.since, D.wire_delta(s.inbox), s.kept)
 
 
 def check_state(s: M.State) -> None:
@@ -207,10 +207,9 @@ def check_state(s: M.State) -> None:
     assert_vector(s.v, N)
     assert type(s.final) is bool
     assert_ids(s.heard)
-    if s.heard.shape[0]:
+    if s.since is not None:
         assert_versions(s.since)
-    else:
-        assert s.since is None
+    assert_int(s.kept, 0, MAX_VERSION)
     check_delta(s.inbox, N_SAMPLES, one_sender=False, where="inbox")
     assert canon_state(decode_state(canon_state(s))) == canon_state(s)
 
@@ -245,6 +244,9 @@ def check_setup(m: M.SetupMsg) -> None:
     k = samples.shape[0]
     assert k <= M.MAX_SAMPLES and samples.shape == (k, m.n) and samples.dtype == F8 and np.isfinite(samples).all()
     assert beta0.shape == (k,) and beta0.dtype == F8 and np.isfinite(beta0).all() and (beta0 >= 0).all()
+    row = m.own_row(k)
+    check_delta(row, k, one_sender=True, where="row")
+    assert row.n_parts <= 1 and (not row.n_parts or (row.parts[0, AGENT], row.parts[0, SINCE]) == (ME, 0))
     assert M.decode_setup(M.encode(m), SWARM, ME) == m
 
 
@@ -315,10 +317,21 @@ BASE_BETA0 = np.full(N_SAMPLES, 1.0 / N_SAMPLES)
 BASE_SCENARIO = {"name": "demo", "agents": 3, "dt": 0.1, "nested": {"a": [1, 2.5, None, True]}}
 
 STATE = M.encode_state(
-    SWARM, ME, 5, 0.5, BASE_X, BASE_V, True, [3, 5], BASE_SINCE, D.join_wire([D.wire_delta(d) for d in BASE_INBOX])
+    SWARM,
+    ME,
+    5,
+    0.5,
+    BASE_X,
+    BASE_V,
+    True,
+    [3, 5],
+    BASE_SINCE,
+    D.join_wire([D.wire_delta(d) for d in BASE_INBOX]),
+    kept=1,
 )
 CONTROL = M.encode_control(SWARM, ME, 5, BASE_U, LED_ME.delta(), LED_ME.held(), True, 4242, rejected=7, known=0.25)
-SETUP = M.encode(M.setup_message(SWARM, ME, BASE_SCENARIO, BASE_SAMPLES, BASE_BETA0, 0.05, 20, 4))
+BASE_ROW = _ledger(ME, [([0, 9], [0.001, 0.002]), ([9], [0.001])]).delta()
+SETUP = M.encode(M.setup_message(SWARM, ME, BASE_SCENARIO, BASE_SAMPLES, BASE_BETA0, 0.05, 20, 4, BASE_ROW))
 STATUS = M.StatusReply(
     swarm=SWARM, tick=3, mode="lockstep", phase="finishing",
     agents=[M.AgentStatus(id=0, pid=10, alive=True, misses=1, x=[1.0, 0.0, 0.0], rejected=2),
@@ -362,7 +375,7 @@ def _admin_kind(name: str, msg: object, *required: str, nullable: tuple[str, ...
 
 KINDS: dict[str, Kind] = {
     "state": Kind(decode_state, STATE, canon_state, check_state,
-                  frozenset({"schema", "swarm", "id", "tick", "t", "x", "v"})),
+                  frozenset({"schema", "swarm", "id", "tick", "t", "x", "v"}), frozenset({"since"})),
     "control": Kind(decode_control, CONTROL, canon_control, check_control,
                     frozenset({"schema", "swarm", "id", "tick", "u"}), frozenset({"known"})),
     "setup": Kind(lambda b: M.decode_setup(b, SWARM, ME), SETUP, M.encode, check_setup,
@@ -752,7 +765,7 @@ def test_every_required_field_is_required_and_every_other_optional(name: str) ->
     obj = unpack(kind.payload)
     seen = set()
     for path in _fields(name):
-        if isinstance(path[-1], int) or path[0] in ("since", "inbox", "held", "delta") and len(path) > 1:
+        if isinstance(path[-1], int) or path[0] in ("since", "inbox", "held", "delta", "row") and len(path) > 1:
             continue  # list elements; the halves of an array pair, which the value tests cover
         seen.add(field(path))
         exc = refusal(kind.decode, pack(removed(obj, path)))
@@ -1036,10 +1049,14 @@ def test_a_value_out_of_range_or_a_bad_array_is_refused(name: str, path: tuple, 
         decode(with_(KINDS[name].payload, path, value))
 
 
-def test_since_is_checked_even_when_no_sender_was_heard() -> None:
+def test_since_is_optional_and_checked_whenever_present() -> None:
     obj = unpack(STATE)
     obj["heard"] = b""
-    assert decode_state(pack(obj)).since is None  # unused without senders
+    assert same_versions(decode_state(pack(obj)).since, BASE_SINCE)  # with no sender heard: for those in range now
+    obj["since"] = None
+    assert decode_state(pack(obj)).since is None  # nobody in range
+    del obj["since"]
+    assert decode_state(pack(obj)).since is None
     for since, match in [({"ids": i8(3, ME), "versions": i8(1, 1)}, r"^state\.since\.ids: expected strictly increasing"),
                          ({"ids": i8(ME), "versions": b""}, r"^state\.since: 1 ids but 0 versions$"),
                          ({"ids": b"\x00" * 3}, r"^state\.since\.ids: 3 bytes")]:  # fmt: skip
@@ -1145,3 +1162,34 @@ def test_one_field_changed_is_refused_or_valid(name: str, data: st.DataObject) -
     path = data.draw(st.sampled_from(paths(obj)))
     value = data.draw(like(get(obj, path)) | wild)
     outcome(name, pack(replaced(obj, path, value)))
+
+
+@pytest.mark.parametrize(
+    ("row", "match"),
+    [
+        (
+            lambda: _ledger(ME + 1, [([2], [0.01])]).delta(),
+            r"^setup\.row\.parts\[0\]: expected agent 2 from version 0, got agent 3",
+        ),
+        (lambda: _since_one(), r"^setup\.row\.parts\[0\]: expected agent 2 from version 0, got agent 2 from version 1"),
+        (lambda: LED_ME.delta(), r"^setup\.row: expected at most one part, got 2"),
+        (lambda: _beyond(), r"^setup\.row\.indices\[0\]: 12 is not a sample index"),
+    ],
+    ids=["another agent", "not from version 0", "two parts", "index beyond the samples"],
+)
+def test_a_setup_row_that_is_not_the_agents_own_whole_row_is_refused(row: Callable[[], Delta], match: str) -> None:
+    obj = unpack(SETUP)
+    w = D.wire_delta(row())
+    obj["row"] = {"parts": w.parts, "idx": w.idx, "val": w.val, "stamp": w.stamp}
+    with pytest.raises(ProtocolError, match=match):
+        M.decode_setup(pack(obj), SWARM, ME)
+
+
+def _since_one() -> Delta:
+    led = _ledger(ME, [([0], [0.01]), ([1], [0.01])])
+    return led.delta({ME: 1})
+
+
+def _beyond() -> Delta:
+    i8 = lambda *v: np.array(v, dtype=np.int64)
+    return Delta(i8(ME, 1, 0, 1, 1).reshape(1, 5), i8(N_SAMPLES), np.array([0.01]), i8(1))

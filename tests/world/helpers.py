@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ def setup_for(core: WorldCore, i: int) -> messages.SetupMsg:
     """What the world answers agent ``i``'s setup query, through the codec."""
     b = core.place(i)
     msg = messages.setup_message(
-        SWARM, i, core.scenario.source, core.samples, core.beta0, b.alpha, b.capacity, core.tick
+        SWARM, i, core.scenario.source, core.samples, core.beta0, b.alpha, b.capacity, core.tick, core.own_row(i)
     )
     return messages.decode_setup(messages.encode(msg), SWARM, i)
 
@@ -35,7 +35,7 @@ def state_payload(core: WorldCore, i: int, inbox: Inbox = NOTHING_HEARD, final: 
     """The state the world sends agent ``i`` at its current tick, with ``inbox`` (as ``World`` encodes it)."""
     b = core.bodies[i]
     return messages.encode_state(
-        SWARM, i, core.tick, core.tick * core.dt, b.x, b.v, final, inbox.heard, inbox.since, inbox.delta
+        SWARM, i, core.tick, core.tick * core.dt, b.x, b.v, final, inbox.heard, inbox.since, inbox.delta, inbox.kept
     )
 
 
@@ -54,6 +54,8 @@ def drive(
     answer: Callable[[int, int], bool] | None = None,
     journal_dir: Path | None = None,
     seen: Callable[[int, dict[int, Inbox], dict[int, messages.Control]], None] | None = None,
+    restart: Callable[[int], Iterable[int]] | None = None,
+    retired: dict[int, list[AgentCore]] | None = None,
 ) -> tuple[WorldCore, list[TickResult], dict[int, AgentCore]]:
     """Run a whole lockstep run in process: world core, one AgentCore per agent.
 
@@ -61,7 +63,10 @@ def drive(
     at tick ``k`` (default: always). With ``journal_dir`` the journal is
     written there as the world process writes it. ``seen(k, inboxes,
     controls)`` is called each tick with the inboxes sent and the controls
-    that reached the world (decoded), before the world steps.
+    that reached the world (decoded), before the world steps. ``restart(k)``
+    names the agents whose process is replaced by a new one at the start of
+    tick ``k`` (from the setup reply, as ``agent.agent`` starts); the old
+    cores are appended to ``retired[i]``.
     """
     core = WorldCore(scenario)
     agents = {}
@@ -72,8 +77,13 @@ def drive(
     results = []
     for k in range(scenario.steps + 1):
         final = k == scenario.steps
+        for i in restart(k) if restart is not None else ():
+            if retired is not None:
+                retired.setdefault(i, []).append(agents[i])
+            core.forget_report(i)
+            agents[i] = AgentCore(SWARM, i, setup_for(core, i), pid=2000 + 100 * k + i)
         ids = core.active_ids()
-        inboxes = {i: core.take_inbox(i) for i in ids}
+        inboxes = core.open_tick(ids)
         decoded = {}
         for i in ids:
             reply, was_final = agents[i].handle(state_payload(core, i, inboxes[i], final))

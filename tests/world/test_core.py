@@ -57,31 +57,46 @@ def test_core_with_agent_cores_reproduces_simulate_bit_for_bit(name, monkeypatch
     assert any(len(a.controller.ledger.known_agents) > 1 for a in agents.values())
 
 
-def test_each_inbox_is_the_senders_deltas_joined_as_received_with_the_least_of_their_reports():
-    sc = small("paper", agents=5, samples=80, steps=8, seed=4)
+def test_each_inbox_is_the_senders_deltas_joined_with_the_least_report_of_those_in_range_now():
+    raw = small("paper", agents=5, samples=80, steps=8, seed=4).source
+    raw["comm"] = {"range": 0.3}  # some pairs in range, some not
+    sc = parse_scenario(raw)
     ticks = []
     core, results, _ = drive(sc, seen=lambda k, inboxes, controls: ticks.append((inboxes, controls)))
-    checked = 0
+    checked = alone = 0
     for k in range(1, len(ticks)):
         inboxes, _ = ticks[k]
         _, sent = ticks[k - 1]
-        pairs = {tuple(p) for p in results[k - 1].heard.tolist()}
+        before = {tuple(p) for p in results[k - 1].heard.tolist()}
+        r = results[k]  # its pairs in range are not listed on the final tick: from its positions
+        in_range = sim.neighbours(core.manifold, r.x, sc.comm_range)
+        now = {(r.ids[a], r.ids[b]) for a, b in zip(*np.nonzero(np.triu(in_range, k=1)))}
         for i, inbox in inboxes.items():
-            expect = sorted(j for j in sent if j != i and (min(i, j), max(i, j)) in pairs)
+            expect = sorted(j for j in sent if j != i and (min(i, j), max(i, j)) in before)
             assert inbox.heard == expect
+            assert inbox.kept == sent[i].held.as_dict()[i]  # the mirror holds all it sent
+            listeners = sorted(j for j in inboxes if j != i and (min(i, j), max(i, j)) in now)
+            if listeners:
+                least = least_versions([sent[j].held for j in listeners])
+                assert inbox.since.as_dict() == least.as_dict()
+            else:
+                assert inbox.since is None
+                alone += 1
             if not expect:
-                assert inbox.since is None and inbox.delta == deltas.EMPTY_DELTA
+                assert inbox.delta == deltas.EMPTY_DELTA
                 continue
             checked += 1
             for f in ("parts", "idx", "val", "stamp"):  # the bytes as they arrived, joined in sender order
                 assert getattr(inbox.delta, f) == b"".join(getattr(sent[j].wire, f) for j in expect)
-            least = least_versions([sent[j].held for j in expect])
-            assert inbox.since.as_dict() == least.as_dict()
             # what the agent decodes is the join of the senders' deltas
             st = messages.decode_state(state_payload(core, i, inbox), SWARM, i, core.n, core.samples.shape[0])
             _same_delta(st.inbox, join([sent[j].delta for j in expect]))
-            assert st.since.as_dict() == least.as_dict() and st.heard.tolist() == expect
-    assert checked > 0
+            assert same_since(st.since, inbox.since) and st.heard.tolist() == expect and st.kept == inbox.kept
+    assert checked > 0 and alone > 0
+
+
+def same_since(a, b):
+    return a is b is None or (a is not None and b is not None and a.as_dict() == b.as_dict())
 
 
 def test_a_missing_control_is_zero_acceleration_a_miss_and_nothing_relayed():
@@ -121,7 +136,7 @@ def test_an_agent_that_left_is_neither_moved_nor_routed():
     assert core.bodies[0].x[0] > r.x[0][0]  # the others coast on
     assert core.bodies[0].inbox.heard == [1] and core.bodies[1].inbox.heard == [0]  # close together, they hear
     assert 2 not in core.bodies[0].inbox.heard + core.bodies[1].inbox.heard
-    assert core.take_inbox(2).heard == []
+    assert core.bodies[2].inbox.heard == []
     assert 2 not in r.heard
 
 
@@ -136,20 +151,24 @@ def test_deltas_reach_exactly_the_agents_within_range(seed, comm_range):
         b.set_up = b.alive = True
         b.x = core.manifold.project(rng.standard_normal(3))
     ids = core.active_ids()
+    first = core.open_tick(ids)
+    assert all(first[i].since is None or len(first[i].since) == 0 for i in ids)  # nobody has reported yet
     reports = {i: Versions.of({j: int(rng.integers(0, 4)) for j in range(6)}) for i in ids}
     r = core.step(ids, _controls(core, ids, reports.__getitem__))
+    inboxes = core.open_tick(ids)
     for i in ids:
-        inbox = core.take_inbox(i)
+        inbox = inboxes[i]
         expect = [j for j in ids if j != i and float(core.manifold.dist(r.x[i], r.x[j])) <= comm_range]
         assert inbox.heard == expect  # increasing
-        if expect:
-            assert inbox.since.as_dict() == least_versions([reports[j] for j in expect]).as_dict()
+        x = core.bodies[i].x  # the ranges now: who will hear i's next delta
+        listeners = [j for j in ids if j != i and float(core.manifold.dist(x, core.bodies[j].x)) <= comm_range]
+        if listeners:
+            assert inbox.since.as_dict() == least_versions([reports[j] for j in listeners]).as_dict()
         else:
             assert inbox.since is None
-        assert core.take_inbox(i).heard == []  # taken: emptied
-        core.bodies[i].inbox = inbox
+        assert core.bodies[i].inbox.heard == []  # taken: emptied
     pairs = {tuple(p) for p in r.heard.tolist()}
-    assert pairs == {(i, j) for i in ids for j in ids if i < j and j in core.bodies[i].inbox.heard}
+    assert pairs == {(i, j) for i in ids for j in ids if i < j and j in inboxes[i].heard}
 
 
 def test_a_control_not_to_relay_feeds_the_mirror_only():
@@ -217,10 +236,18 @@ def test_the_mirror_of_an_own_row_is_the_agents_row_whatever_order_the_deltas_ar
         deltas.append(me.delta(before))  # what changed in this step, both rows
         assert deltas[-1].parts[:, AGENT].tolist() == [0, 1]
     order = data.draw(st.permutations(range(len(deltas))), label="order")
-    body = Body(0, np.zeros(3), np.zeros(3), 0.1, 5, np.zeros(n))
+    body = Body(0, np.zeros(3), np.zeros(3), 0.1, 5, np.zeros(n), np.zeros(n, dtype=np.int64))
     reference = Ledger(7, beta0)
     for k in order:
         mirror_own_row(body, deltas[k])
         reference.merge(deltas[k])
     np.testing.assert_array_equal(body.consumed, me.consumed(0))
     np.testing.assert_array_equal(body.consumed, reference.consumed(0))
+    np.testing.assert_array_equal(body.stamps, me.stamps(0))
+    # kept never skips a version; what the agent sends from kept on fills it
+    version = me.versions()[0]
+    assert body.kept <= version
+    if order == sorted(order):
+        assert body.kept == version
+    mirror_own_row(body, me.delta({0: body.kept, 1: 10**6}))
+    assert body.kept == version
