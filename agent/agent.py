@@ -128,10 +128,17 @@ class AgentCore:
         self.last_tick = -1
         self.rejected = 0
         self.stale = 0
+        self.repeated = 0
         self.last_error = ""
+        self._last_out: bytes | None = None  # the control that answered last_tick
 
     def decode(self, payload: bytes) -> messages.State | None:
-        """A state that validates and moves time forward; or None (counted in :attr:`rejected` or :attr:`stale`)."""
+        """A state that validates and does not go back in time; or None (counted in :attr:`rejected` or :attr:`stale`).
+
+        A state of the tick answered last is returned too (:meth:`handle`
+        answers it with the same control); one of a tick not answered, or
+        older, is stale.
+        """
         try:
             if self.key is not None:
                 _, payload = messages.decode_signed(payload, "state", self.swarm, self._key, self.agent_id)
@@ -143,7 +150,7 @@ class AgentCore:
             self.rejected += 1
             self.last_error = str(exc)
             return None
-        if state.tick <= self.last_tick:
+        if state.tick < self.last_tick or (state.tick == self.last_tick and self._last_out is None):
             self.stale += 1
             return None
         self.last_tick = state.tick
@@ -164,6 +171,10 @@ class AgentCore:
     def handle(self, payload: bytes) -> tuple[bytes | None, bool]:
         """One state in, in the simulator's tick order (:mod:`rd2oc_swarm.sim`); its control out.
 
+        A second state of the tick answered last (a world resumed from its
+        journal sends the tick in flight again) gets the same control again,
+        byte for byte, counted in :attr:`repeated`.
+
         Returns
         -------
         control : bytes or None
@@ -172,9 +183,13 @@ class AgentCore:
         final : bool
             That state was the final one.
         """
+        answered = self.last_tick if self._last_out is not None else None
         state = self.decode(payload)
         if state is None:
             return None, False
+        if state.tick == answered:
+            self.repeated += 1
+            return self._last_out, state.final
         c = self.controller
         c.incoming(state.inbox, check=False)  # decode_state checked it
         # decode() checked x (shape (n,), on the manifold) and v (tangent at x): no second check
@@ -184,6 +199,7 @@ class AgentCore:
         out = self.control_payload(state.tick, u, c.outgoing(state.since, state.kept), bool(state.final))
         if self.key is not None:
             out = messages.encode_signed(out, "control", self.swarm, self.agent_id, self.key)
+        self._last_out = out
         return out, state.final
 
 
@@ -208,6 +224,7 @@ class AgentProcess:
         self._final_tick: int | None = None
         self._world: list[bool] = []  # the world's token, as it came and went
         self._logged_rejects = 0
+        self.run_id = ""  # the run of the first setup reply
 
     def log(self, text: str) -> None:
         print(f"rd2oc-agent[{self.swarm}/{self.agent_id}]: {text}", file=sys.stderr, flush=True)
@@ -220,7 +237,7 @@ class AgentProcess:
         SetupRefused
             The world answered with an error.
         """
-        request = messages.encode(messages.SetupRequest(swarm=self.swarm, id=self.agent_id))
+        request = messages.encode(messages.SetupRequest(swarm=self.swarm, id=self.agent_id, run=self.run_id))
         if self.key is not None:
             request = messages.encode_signed(request, "setup-request", self.swarm, self.agent_id, self.key)
         key = keys.setup_key(self.swarm)
@@ -296,6 +313,7 @@ class AgentProcess:
             except ConfigError as exc:
                 self.log(f"unusable setup: {exc}")
                 return EXIT_USAGE
+            self.run_id = setup.run
             self._pub = session.declare_publisher(
                 keys.control_key(sw, me),
                 congestion_control=zenoh.CongestionControl.BLOCK,

@@ -88,7 +88,10 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
     pieces = args.pieces or frozenset(PIECES)
     try:
         validate_swarm(args.swarm, "--swarm")
-        scenario = scenario_from_args(args)
+        if args.resume is not None:
+            scenario = _resumed(args)
+        else:
+            scenario = scenario_from_args(args)
         scenario.build_manifold()
         if "router" in pieces:
             listen = router_listen(args.listen or [], args.router_config or args.zenoh_config)
@@ -99,12 +102,13 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
             world_args.append("--no-plot")
         share = "" if pieces == set(PIECES) else "-" + "+".join(p for p in PIECES if p in pieces)
         out = args.out or str(Path("runs") / f"launch-{scenario.name}{share}-{time.strftime('%Y%m%d-%H%M%S')}")
+        run_dir = Path(args.resume).resolve() if args.resume is not None else check_out_dir(out).resolve()
         opts = LaunchOptions(
             scenario_args=scenario_argv(args),
             agents=scenario.agents,
             swarm=args.swarm,
             listen=listen,
-            run_dir=check_out_dir(out).resolve(),
+            run_dir=run_dir,
             mode=args.mode,
             zenoh_config=args.zenoh_config,
             zenoh_set=list(args.zenoh_set or ()),
@@ -117,6 +121,7 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
             router_config=args.router_config,
             agent_args=_agent_args(args),
             key_file=None if args.key_file is None else str(Path(args.key_file).resolve()),
+            resume=args.resume is not None,
         )
         opts.check()
         from .wire.auth import read_master
@@ -132,6 +137,33 @@ def _launch(args: argparse.Namespace, rest: list[str]) -> int:
     except (Rd2ocError, ValueError) as exc:
         return _fail("launch", exc)
     return launch(opts, out=lambda s: print(s, flush=True))
+
+
+def _resumed(args: argparse.Namespace) -> Any:
+    """``launch --resume DIR``: the run's scenario, mode and swarm from its journal; its team of the last tick.
+
+    Raises
+    ------
+    ConfigError
+    """
+    from .errors import ConfigError
+    from .runs.runlog import read_journal
+    from .scenario import parse_scenario
+
+    if args.out is not None:
+        raise ConfigError("--resume DIR goes on in DIR: leave --out out")
+    journal = read_journal(args.resume)
+    if journal.end is not None and journal.end.get("complete"):
+        raise ConfigError(f"--resume: the run in {args.resume} completed; nothing to resume")
+    if journal.ticks and journal.ticks[-1]["u"] is None:
+        raise ConfigError(f"--resume: the run in {args.resume} ended with a final tick; nothing to resume")
+    header = journal.header
+    args.swarm, args.mode = header["swarm"], header["mode"]
+    if args.ids is None and journal.ticks:
+        last = journal.ticks[-1]
+        killed = {ev["id"] for rec in journal.ticks for ev in rec["events"] if ev["event"] == "kill"}
+        args.ids = sorted(set(last["ids"]) - set(last["left"]) - killed) or None
+    return parse_scenario(header["scenario"], origin=f"{args.resume}: journal header")
 
 
 # ----------------------------------------------------------------- clients
@@ -307,6 +339,13 @@ def add_swarm_commands(subparsers: Any) -> None:
         help="set one zenoh option in the world and agents, repeatable",
     )
     p.add_argument("--out", metavar="DIR", help="run folder (must not exist or be empty)")
+    p.add_argument(
+        "--resume",
+        metavar="DIR",
+        default=None,
+        help="go on with the run in DIR, whose world died (its journal gives the scenario, mode and swarm; "
+        "new agent processes for its team)",
+    )
     add_mode_arguments(p)
     p.add_argument(
         "--tick-timeout",

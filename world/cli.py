@@ -11,7 +11,9 @@ from pathlib import Path
 
 from rd2oc_swarm.argtypes import add_mode_arguments, add_scenario_arguments, scenario_from_args, seconds
 from rd2oc_swarm.errors import ConfigError, Rd2ocError
+from rd2oc_swarm.runs.runlog import JournalWriter
 from rd2oc_swarm.runtime.processes import LIFELINE_SIGNAL, die_with_parent
+from rd2oc_swarm.scenario import parse_scenario
 from rd2oc_swarm.wire import auth, bus, keys
 from rd2oc_swarm.wire.bus import NO_SHM
 
@@ -29,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         metavar="DIR",
         help="run folder (must not exist, or hold nothing but logs/, keys/ and pids.json)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on with the run in --out from its journal (its world died); the scenario, mode and swarm "
+        "are the journal's, the scenario options are ignored",
     )
     add_mode_arguments(p)
     add_scenario_arguments(p)
@@ -93,8 +101,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.zenoh_set = [*NO_SHM, *user_set]  # the user's --zenoh-set comes last and wins
     try:
         keys.validate_swarm(args.swarm, "--swarm")
-        scenario = scenario_from_args(args)
-        run_dir = _prepare_run_dir(args.out)
+        resumed = None
+        if args.resume:
+            resumed = JournalWriter.resume(args.out)
+            header = resumed[1].header
+            if header.get("swarm") != args.swarm:
+                raise ConfigError(
+                    f"--resume: the run in {args.out} is of swarm {header.get('swarm')!r}, not {args.swarm!r}"
+                )
+            scenario = parse_scenario(header["scenario"], origin=f"{args.out}: journal header")
+            args.mode = header["mode"]
+            run_dir = Path(args.out)
+        else:
+            scenario = scenario_from_args(args)
+            run_dir = _prepare_run_dir(args.out)
         conf = bus.config_from_args(args, "client", lease_ms=args.lease_ms)
         connect = args.connect or (
             bus.endpoints(conf, "connect/endpoints") if args.zenoh_config else [bus.DEFAULT_ENDPOINT]
@@ -105,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             zenoh_config=args.zenoh_config, zenoh_set=user_set, tick_timeout=args.tick_timeout,
             start_timeout=args.start_timeout, idle_timeout=args.idle_timeout, figure=not args.no_plot,
             spawn_agents=not args.no_spawn, keyring=keyring,
-            use_finalizer=True, drops=Drops.from_env(os.environ),
+            use_finalizer=True, drops=Drops.from_env(os.environ), resumed=resumed,
         )  # fmt: skip
     except (Rd2ocError, ValueError) as exc:
         print(f"rd2oc-world: error: {exc}", file=sys.stderr)

@@ -261,6 +261,9 @@ class TickResult:
         Entries of the team belief that changed during this tick.
     delta_entries : float
         Mean entries per delta received this tick.
+    controls : dict
+        The controls applied, by agent id (what the journal needs to resume
+        the run: their deltas and reports).
     """
 
     tick: int
@@ -275,6 +278,7 @@ class TickResult:
     belief_idx: np.ndarray
     belief_val: np.ndarray
     delta_entries: float
+    controls: dict[int, Control] = field(default_factory=dict)
 
 
 class WorldCore:
@@ -507,6 +511,7 @@ class WorldCore:
             belief_idx=changed,
             belief_val=self.team_belief[changed].copy(),
             delta_entries=float(np.mean(entries)) if entries else 0.0,
+            controls=dict(controls),
         )
         if not final:
             self.tick = k + 1

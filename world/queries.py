@@ -25,17 +25,21 @@ class Queries:
 
     def _q_setup(self: World, payload: bytes) -> bytes:
         if self.keyring is None:
-            agent_id = messages.decode_setup_request(payload, self.swarm)
+            request = messages.decode_setup_request(payload, self.swarm)
         else:
             signer, payload = messages.decode_signed(payload, "setup-request", self.swarm, self.keyring.agent)
-            agent_id = messages.decode_setup_request(payload, self.swarm)
-            if agent_id != signer:
-                raise ProtocolError(f"setup request: for agent {agent_id}, signed for agent {signer}")
+            request = messages.decode_setup_request(payload, self.swarm)
+            if request.id != signer:
+                raise ProtocolError(f"setup request: for agent {request.id}, signed for agent {signer}")
+        agent_id = request.id
+        if request.run and request.run != self.run_id:
+            raise ConfigError(f"agent {agent_id} took part in run {request.run}; this world runs {self.run_id}")
         body = self.core.bodies.get(agent_id)
         if body is not None and body.killed:
             raise ConfigError(f"agent {agent_id} was killed in this run; use another id")
         body = self.core.place(agent_id)
-        self.core.forget_report(agent_id)
+        if not request.run:  # a new process: it holds only what this reply gives it
+            self.core.forget_report(agent_id)
         if not body.set_up:
             body.set_up = True
             self.tick_events.append({"event": "setup", "id": agent_id})
@@ -51,6 +55,7 @@ class Queries:
             body.capacity,
             self.core.tick,
             self.core.own_row(agent_id),
+            self.run_id,
         )
         return self._sign(messages.encode(msg), "setup", agent_id)
 

@@ -15,12 +15,13 @@ from typing import Any
 import numpy as np
 
 from rd2oc_swarm.runs.runlog import pack_array
+from rd2oc_swarm.wire.deltas import wire_delta, wire_versions
 
-from .core import TickResult, WorldCore
+from .core import Control, TickResult, WorldCore
 
 
-def header_record(core: WorldCore, swarm: str, mode: str) -> dict[str, Any]:
-    """The journal's header fields: scenario, target, mode, swarm, pid, start time."""
+def header_record(core: WorldCore, swarm: str, mode: str, run_id: str = "") -> dict[str, Any]:
+    """The journal's header fields: scenario, target, mode, swarm, pid, start time, the run's id."""
     return {
         "swarm": swarm,
         "mode": mode,
@@ -29,6 +30,7 @@ def header_record(core: WorldCore, swarm: str, mode: str) -> dict[str, Any]:
         "beta0": pack_array(core.beta0),
         "world_pid": os.getpid(),
         "started": time.time(),
+        "run": run_id,
     }
 
 
@@ -71,10 +73,23 @@ def tick_record(
         "belief_val": pack_array(result.belief_val),
         "delta_entries": result.delta_entries,
         "rejected_messages": rejected_messages,
+        "controls": [_control_record(i, c) for i, c in sorted(result.controls.items()) if c.delta is not None],
     }
     if latency is not None:
         record["latency"] = pack_array(np.array([math.nan if t is None else t for t in latency], dtype=np.float64))
     return record
+
+
+def _control_record(agent_id: int, c: Control) -> dict[str, Any]:
+    """What a resumed world needs of one control: its delta (as relayed), report and whether it was relayed."""
+    w = c.wire if c.wire is not None else wire_delta(c.delta)
+    held = wire_versions(c.held)
+    return {
+        "id": agent_id,
+        "relay": c.relay and c.wire is not None,
+        "delta": [w.parts, w.idx, w.val, w.stamp],
+        "held": None if c.held is None else [held.ids, held.versions],
+    }
 
 
 def end_record(core: WorldCore, reason: str, complete: bool, wall: float, rejected_messages: int = 0) -> dict[str, Any]:

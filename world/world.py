@@ -54,6 +54,7 @@ from __future__ import annotations
 import contextlib
 import os
 import queue
+import secrets
 import signal
 import subprocess
 import sys
@@ -65,7 +66,7 @@ from typing import Any
 import numpy as np
 
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
-from rd2oc_swarm.runs.runlog import JournalWriter, finalize
+from rd2oc_swarm.runs.runlog import Journal, JournalWriter, finalize
 from rd2oc_swarm.runtime.events import EventQueue
 from rd2oc_swarm.runtime.processes import (
     agent_command,
@@ -84,6 +85,7 @@ from .faults import Drops
 from .finalizer import Finalizer
 from .queries import Queries
 from .recorder import end_record, header_record, tick_record
+from .resume import resume_core
 
 #: Most events (messages, tokens, queries) queued for the main loop; beyond it they are dropped and counted.
 EVENT_QUEUE = 100_000
@@ -148,11 +150,13 @@ class World(Queries):
         keyring: auth.Keyring | None = None,
         use_finalizer: bool = False,
         drops: Drops | None = None,
+        resumed: tuple[JournalWriter, Journal] | None = None,
     ) -> None:
         if mode not in messages.MODES:
             raise ConfigError(f"mode: expected one of {list(messages.MODES)}, got {mode!r}")
         self.swarm = keys.validate_swarm(swarm)
-        self.core = WorldCore(scenario)
+        self.resumed = resumed
+        self.core = WorldCore(scenario) if resumed is None else resume_core(scenario, resumed[1])
         self.scenario = scenario
         self.run_dir = Path(run_dir)
         self.conf = conf
@@ -170,6 +174,7 @@ class World(Queries):
         self.keyring = keyring
         self.use_finalizer = use_finalizer
         self.drops = drops
+        self.run_id = secrets.token_hex(16) if resumed is None else str(resumed[1].header.get("run", ""))
         self._finalizer: Finalizer | None = None
         self._key_files: list[Path] = []
         self.steps = scenario.steps
@@ -248,8 +253,11 @@ class World(Queries):
         """
         import zenoh
 
-        header = header_record(self.core, self.swarm, self.mode)
-        self.journal = JournalWriter(self.run_dir, header)
+        if self.resumed is None:
+            self.journal = JournalWriter(self.run_dir, header_record(self.core, self.swarm, self.mode, self.run_id))
+        else:
+            self.journal = self.resumed[0]
+            self.log(f"resuming the run in {self.run_dir} at tick {self.core.tick} (run {self.run_id})")
         if self.use_finalizer:
             try:  # forked now, before the session: see world.finalizer
                 self._finalizer = Finalizer(self.run_dir, self.figure)
@@ -284,7 +292,10 @@ class World(Queries):
                         return 1
                     self.phase = "running"
                     quiet_gc()
-                    self.t_start = time.monotonic()
+                    wall_before = (
+                        float(self.resumed[1].ticks[-1]["wall"]) if self.resumed and self.resumed[1].ticks else 0.0
+                    )
+                    self.t_start = time.monotonic() - wall_before
                     reason, complete = self._loop()
                     code = 1 if self.abort else 0
                 finally:
@@ -552,8 +563,12 @@ class World(Queries):
         self._publisher(body.id).put(self._state_payload(body, tick, inbox, final))
 
     def _wait_for_team(self) -> bool:
-        """Wait for the scenario's agents before tick 0; False if none came."""
+        """Wait for the scenario's agents before tick 0 (resumed: those of the last tick); False if none came."""
         team = set(range(self.scenario.agents))
+        if self.resumed is not None and self.resumed[1].ticks:
+            last = self.resumed[1].ticks[-1]
+            team = {int(i) for i in last["ids"]} - {int(i) for i in last["left"]}
+            team = {i for i in team if not self.core.bodies[i].killed}
         deadline = time.monotonic() + self.start_timeout
         while time.monotonic() < deadline and not self.abort and self.stop_requested is None:
             self.pump(0.05)

@@ -5,12 +5,15 @@ maps, one per record, each written whole and flushed before the next tick
 starts, so a crash (even SIGKILL) loses at most the tick in flight:
 
 - a ``header`` record first: the scenario (``Scenario.source``), the target
-  samples and weights, the mode, the swarm name;
+  samples and weights, the mode, the swarm name, the run's id;
 - one ``tick`` record per tick ``k``: the ids present, their ``x_k`` and
   ``v_k``, the ``u_k`` applied (``None`` on the final tick), who missed, who
   heard whom, joins and leaves, the coverage progress after tick ``k``'s
-  consumption and the entries of the team belief that changed;
-- an ``end`` record when the run finishes normally.
+  consumption and the entries of the team belief that changed, and each
+  control's delta and report (``controls``: what a world resumed from the
+  journal needs, :mod:`world.resume`);
+- an ``end`` record when the world ends the run (``complete`` False when it
+  ended early; :meth:`JournalWriter.resume` goes on from before such a one).
 
 Arrays travel as ``{"dtype", "shape", "data"}`` maps (little-endian float64
 or int64), as on the wire. A truncated last record (the tick in flight when
@@ -91,13 +94,43 @@ class JournalWriter:
         If the folder already holds a journal.
     """
 
-    def __init__(self, run_dir: str | Path, header: dict[str, Any]) -> None:
+    def __init__(self, run_dir: str | Path, header: dict[str, Any] | None) -> None:
         self.path = Path(run_dir) / JOURNAL
+        if header is None:  # see resume()
+            self._file: BinaryIO | None = None
+            return
         try:
-            self._file: BinaryIO | None = open(self.path, "xb")  # noqa: SIM115 -- closed by close()
+            self._file = open(self.path, "xb")  # noqa: SIM115 -- closed by close()
         except FileExistsError:
             raise ConfigError(f"{self.path}: exists already; a run folder holds one run") from None
         self.append({"kind": "header", "schema": JOURNAL_SCHEMA, **header})
+
+    @classmethod
+    def resume(cls, run_dir: str | Path) -> tuple[JournalWriter, Journal]:
+        """Go on appending to a run's journal: what it holds, and a writer after its last whole tick record.
+
+        A cut last record (the tick in flight when the writer died) is cut
+        off, and so is the end record of a run that did not complete (its
+        world ended early: ``journal.end`` still shows it).
+
+        Raises
+        ------
+        ConfigError
+            As :func:`read_journal`; if the run completed; or if the file
+            cannot be opened for writing.
+        """
+        journal, whole = _read(Path(run_dir) / JOURNAL)
+        if journal.end is not None and journal.end.get("complete"):
+            raise ConfigError(f"{run_dir}: the run completed; nothing to resume")
+        writer = cls(run_dir, None)
+        try:
+            f = open(writer.path, "r+b")  # noqa: SIM115 -- closed by close()
+        except OSError as exc:
+            raise ConfigError(f"{writer.path}: cannot append: {exc}") from None
+        f.truncate(whole)
+        f.seek(whole)
+        writer._file = f
+        return writer, journal
 
     def append(self, record: dict[str, Any]) -> None:
         """Write one record and flush it to the operating system."""
@@ -207,14 +240,19 @@ def read_journal(run_dir: str | Path) -> Journal:
     ConfigError
         If there is no journal, or its first record is not a header.
     """
-    path = Path(run_dir) / JOURNAL
+    return _read(Path(run_dir) / JOURNAL)[0]
+
+
+def _read(path: Path) -> tuple[Journal, int]:
+    """:func:`read_journal` of the file ``path``, and the byte offset after its last whole header or tick record."""
     try:
         f = open(path, "rb")  # noqa: SIM115
     except FileNotFoundError:
-        raise ConfigError(f"{run_dir}: no {JOURNAL}") from None
+        raise ConfigError(f"{path.parent}: no {JOURNAL}") from None
     except OSError as exc:
         raise ConfigError(f"{path}: unreadable: {exc}") from None
     journal: Journal | None = None
+    whole = 0
     with f:
         unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=True, max_buffer_size=1 << 30)
         try:
@@ -228,9 +266,11 @@ def read_journal(run_dir: str | Path) -> Journal:
                     journal.ticks.append(record)
                 elif kind == "end":
                     journal.end = record
+                    continue  # after the ticks: a resumed run goes on from before it
                 else:
                     journal.damaged = True
                     break
+                whole = unpacker.tell()
         except (msgpack.exceptions.UnpackException, ValueError) as exc:
             if isinstance(exc, ConfigError):
                 raise
@@ -239,7 +279,7 @@ def read_journal(run_dir: str | Path) -> Journal:
             journal.damaged = True
     if journal is None:
         raise ConfigError(f"{path}: empty journal")
-    return journal
+    return journal, whole
 
 
 # ------------------------------------------------------------------ arrays of a run

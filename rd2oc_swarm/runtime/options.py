@@ -174,6 +174,9 @@ class LaunchOptions:
         The swarm's master key (secure profile): passed to the world; each
         agent started here gets its own key file, ``<run_dir>/keys/agent-<i>.key``
         (mode 0600, removed when the launcher ends). None: unsigned messages.
+    resume : bool
+        The world goes on with the run in ``run_dir`` from its journal
+        (``launch --resume``) instead of starting one.
     """
 
     scenario_args: list[str]
@@ -193,6 +196,7 @@ class LaunchOptions:
     router_config: str | None = None
     agent_args: list[str] = field(default_factory=list)
     key_file: str | None = None
+    resume: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.listen, str):

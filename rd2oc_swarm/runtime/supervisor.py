@@ -46,6 +46,8 @@ from .starter import AgentStarter, StarterError
 
 #: Exit codes of :meth:`Supervisor.run`.
 EXIT_OK, EXIT_FAILED, EXIT_SIGNAL = 0, 1, 130
+#: How many times one launch starts the world again after it died by a signal.
+MAX_RESUMES = 3
 
 
 class Supervisor:
@@ -67,6 +69,7 @@ class Supervisor:
         self.logs = opts.run_dir / "logs"
         self.router: subprocess.Popen | None = None
         self.world: subprocess.Popen | None = None
+        self.resumes = 0  # worlds started again after one died
         self.starter: AgentStarter | None = None
         self.agents: dict[int, ChildProcess] = {}
         self.foreign: dict[int, int] = {}  # agents the world started: id -> pid
@@ -149,12 +152,12 @@ class Supervisor:
             # The world starts with the router when no other process can hold the router's endpoints (so the
             # world, which retries its session, cannot reach a stranger's router): their start-ups overlap.
             if "world" in opts.pieces and opts.router_config is None and all(tcp_address(ep) for ep in listen):
-                self._start_world()
+                self._start_world(resume=opts.resume)
             if not self._wait_router():
                 self.err(f"launch: the router did not start on {' '.join(listen)} (see {self.logs / 'router.log'})")
                 return self._failed()
         if "world" in opts.pieces and self.world is None:
-            self._start_world()
+            self._start_world(resume=opts.resume)
         if self.starter is not None:
             code = self._start_agents()
             if code is not None:
@@ -180,14 +183,15 @@ class Supervisor:
         self.out(self._ready_line(status))
         return self._supervise()
 
-    def _start_world(self) -> None:
+    def _start_world(self, resume: bool = False) -> None:
+        """Start the world; ``resume``: a new one for the run in the run folder, from its journal."""
         opts = self.opts
         cmd = python_module(
             "world", "--swarm", opts.swarm, "--out", str(opts.run_dir), f"--{opts.mode}", *opts.scenario_args,
             *opts.zenoh_args(opts.client_connect), *opts.world_args,
-            *(["--key-file", opts.key_file] if opts.key_file else []),
+            *(["--key-file", opts.key_file] if opts.key_file else []), *(["--resume"] if resume else []),
         )  # fmt: skip
-        self.world = spawn(cmd, self.logs / "world.log")
+        self.world = spawn(cmd, self.logs / "world.log")  # appended to: both halves of a resumed run
 
     def _start_agents(self) -> int | None:
         """Fork every agent of this launcher from the starter; an exit code if that fails, else None."""
@@ -342,6 +346,16 @@ class Supervisor:
                     if world.returncode == 0 and (opts.run_dir / "metrics.json").is_file():
                         self.out(_summary(opts.run_dir))
                         return EXIT_OK
+                    if (
+                        world.returncode < 0 and self.resumes < MAX_RESUMES
+                    ):  # killed by a signal: it did not end the run
+                        self.resumes += 1
+                        self.err(f"launch: the world (pid {world.pid}) died: {exit_text(world.returncode)}; "
+                                 f"resuming the run from its journal ({self.resumes} of {MAX_RESUMES})")  # fmt: skip
+                        self._start_world(resume=True)
+                        world = self.world
+                        self._write_pids()
+                        continue
                     self.err(f"launch: the world exited with code {world.returncode} (see {self.logs / 'world.log'})")
                     return EXIT_FAILED
             elif self.agents and all(p.poll() is not None for p in self.agents.values()):

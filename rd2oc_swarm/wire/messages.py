@@ -81,6 +81,7 @@ Swarm = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 AgentId = Annotated[int, Meta(ge=0, le=MAX_AGENT_ID)]
 Tick = Annotated[int, Meta(ge=0, le=MAX_TICK)]
 Version = Annotated[int, Meta(ge=0, le=MAX_VERSION)]
+RunId = Annotated[str, Meta(pattern=r"^[0-9a-f]{0,32}$")]
 Count = Annotated[int, Meta(ge=0, le=MAX_COUNT)]
 Pid = Annotated[int, Meta(ge=0, le=MAX_PID)]
 Amount = Annotated[float, Meta(ge=0.0, le=sys.float_info.max)]  # finite: NaN and inf fail
@@ -316,9 +317,15 @@ def decode_control(payload: bytes, swarm: str, agent_id: int | None, n: int, n_s
 
 # ------------------------------------------------------------------ joining
 class SetupRequest(_Message, kw_only=True, frozen=True):
-    """Agent ``id`` -> world, a query on ``rd2oc/<swarm>/world/setup``."""
+    """Agent ``id`` -> world, a query on ``rd2oc/<swarm>/world/setup``.
+
+    ``run``: the run the agent took part in (the ``run`` of its first setup
+    reply), asking again after the world's token came back; empty for a new
+    process.
+    """
 
     id: AgentId
+    run: RunId = ""
 
 
 class SetupMsg(_Message, kw_only=True, frozen=True):
@@ -331,7 +338,8 @@ class SetupMsg(_Message, kw_only=True, frozen=True):
     consumption steps; ``tick``: the tick the agent joins at; ``row``: the
     agent's own ledger row as the world holds it (a delta of one part for
     ``id`` from version 0, or empty), which an agent started again under its
-    id begins from.
+    id begins from; ``run``: the run's id (32 hex digits), the same for a
+    world resumed from the run's journal.
     """
 
     id: AgentId
@@ -343,6 +351,7 @@ class SetupMsg(_Message, kw_only=True, frozen=True):
     capacity: Annotated[int, Meta(ge=0, le=MAX_TICK)]
     tick: Tick = 0
     row: WireDelta = EMPTY_DELTA
+    run: RunId = ""
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """``(samples, beta0)``: shape=[N, n] and [N], validated.
@@ -390,12 +399,13 @@ def setup_message(
     capacity: int,
     tick: int,
     row: Delta | None = None,
+    run: str = "",
 ) -> SetupMsg:
     """The world's setup reply for ``agent_id`` (``row``: its own ledger row as the world holds it)."""
     return SetupMsg(swarm=swarm, id=agent_id, scenario=dict(scenario), n=int(samples.shape[1]),
                     samples=np.ascontiguousarray(samples, dtype=_F8).tobytes(),
                     beta0=np.ascontiguousarray(beta0, dtype=_F8).tobytes(), alpha=alpha, capacity=capacity,
-                    tick=tick, row=EMPTY_DELTA if row is None else wire_delta(row))  # fmt: skip
+                    tick=tick, row=EMPTY_DELTA if row is None else wire_delta(row), run=run)  # fmt: skip
 
 
 def _plain(value: object, name: str, depth: int = 0) -> None:
@@ -430,14 +440,14 @@ def decode_setup(payload: bytes, swarm: str, agent_id: int | None) -> SetupMsg:
     return msg
 
 
-def decode_setup_request(payload: bytes, swarm: str) -> int:
-    """The agent id a setup query asks for.
+def decode_setup_request(payload: bytes, swarm: str) -> SetupRequest:
+    """A setup query (the agent id it asks for, the run it took part in).
 
     Raises
     ------
     ProtocolError
     """
-    return _decode(payload, SetupRequest, "setup request", swarm).id
+    return _decode(payload, SetupRequest, "setup request", swarm)
 
 
 # ------------------------------------------------------------------ signed envelopes

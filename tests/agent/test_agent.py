@@ -123,12 +123,13 @@ def test_time_must_move_forward(world):
     first, final = agent.handle(state_payload(world, 0))
     c = decode_reply(world, 0, first)
     assert c.tick == 0 and c.pid == 4242 and not c.done and not final and c.rejected == 0
-    again, _ = agent.handle(state_payload(world, 0))
-    assert again is None and agent.stale == 1 and agent.rejected == 0
+    again, _ = agent.handle(state_payload(world, 0))  # the same tick again (a resumed world): the same control
+    assert again == first and agent.repeated == 1 and agent.stale == 0 and agent.rejected == 0
     later, _ = agent.handle(state_payload(_at(world, 3), 0))  # ticks may be skipped (a missed state)
     assert decode_reply(world, 0, later).tick == 3
     older, _ = agent.handle(state_payload(_at(world, 2), 0))
-    assert older is None and agent.stale == 2 and agent.last_tick == 3
+    assert older is None and agent.stale == 1 and agent.last_tick == 3
+    assert agent.handle(state_payload(_at(world, 3), 0))[0] == later and agent.repeated == 2
 
 
 def test_each_state_is_answered_in_the_simulators_order(world):

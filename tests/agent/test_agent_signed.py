@@ -134,5 +134,5 @@ def test_the_agent_signs_its_setup_query_and_takes_only_a_setup_signed_with_its_
     got = proc.query_setup(session, time.monotonic() + 5.0)
     assert got is not None and got.id == 0
     signer, body = messages.decode_signed(session.requests[0], "setup-request", SWARM, RING.agent)
-    assert signer == 0 and messages.decode_setup_request(body, SWARM) == 0
+    assert signer == 0 and messages.decode_setup_request(body, SWARM).id == 0
     assert proc.query_setup(_Session(setup, forged), time.monotonic() + 0.3) is None  # never a forged one

@@ -146,8 +146,7 @@ class Launched:
             self.swarm,
             "--listen",
             self.endpoint,
-            "--out",
-            str(self.run_dir),
+            *([] if "--resume" in args else ["--out", str(self.run_dir)]),
             *args,
         ]
         self.proc = subprocess.Popen(

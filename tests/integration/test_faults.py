@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import signal
+import subprocess
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -17,7 +20,7 @@ from rd2oc_swarm.coverage.delta import Delta, Versions
 from rd2oc_swarm.errors import ProtocolError
 from rd2oc_swarm.runs.plot import plot_trajectories
 from rd2oc_swarm.runs.records import load_run
-from rd2oc_swarm.runs.runlog import load_any
+from rd2oc_swarm.runs.runlog import load_any, read_journal
 from rd2oc_swarm.runtime.admin import AdminError, query_status
 from rd2oc_swarm.runtime.processes import (
     agent_command,
@@ -284,3 +287,76 @@ def test_lost_states_and_controls_delay_mass_but_lose_none(launched, tmp_path):
     assert (
         metrics["coverage_progress"] <= sum(own.values()) / float(beta0.sum()) + 1e-12
     )  # mass taken twice counts once
+
+
+@pytest.mark.timeout(240)
+def test_a_sigkilled_world_is_resumed_and_the_run_is_still_the_simulation(launched):
+    """The launcher starts the world again from its journal; the agents, which waited, go on: one journal,
+    each tick once, and the lockstep run still reproduces `simulate`."""
+    args = ["--scenario", "paper", "--agents", "4", "--samples", "120", "--steps", "400", "--seed", "0", "--no-plot",
+            "--lockstep", "--tick-timeout", "20"]  # fmt: skip
+    sw = launched(*args)
+    sw.wait_ready()
+    wait_until(lambda: (sw.status() or {}).get("tick", 0) >= 40, 60, "tick 40")
+    world_pid = sw.status()["world_pid"]
+    os.kill(world_pid, signal.SIGKILL)
+    assert sw.wait_exit(180) == 0, sw.err.text() + sw.logs()
+    assert "resuming the run from its journal" in sw.err.text()
+    journal = read_journal(sw.run_dir)
+    assert [r["tick"] for r in journal.ticks] == list(range(401)) and journal.end is not None
+    metrics, arrays = load_run(sw.run_dir)
+    ref = run(named_scenario("paper").with_overrides(agents=4, samples=120, steps=400, seed=0))
+    assert arrays["positions"].shape == ref.positions.shape
+    per_tick = np.abs(arrays["positions"] - ref.positions).max(axis=(1, 2))
+    assert per_tick.max() <= 1e-9, f"worst tick {int(per_tick.argmax())}: {per_tick.max():.3g}"
+    np.testing.assert_allclose(arrays["coverage"], ref.coverage, rtol=0, atol=1e-12)
+    assert metrics["complete"] and metrics["ticks"] == 401
+
+
+def _world(swarm: str, ep: str, out: Path, steps: int, log: Path) -> subprocess.Popen:
+    cmd = ["world", "--swarm", swarm, "--connect", ep, "--out", str(out), "--scenario", "sphere", "--agents", "2",
+           "--samples", "60", "--steps", str(steps), "--no-plot"]  # fmt: skip
+    return spawn(python_module(*cmd), log)
+
+
+@pytest.mark.timeout(240)
+def test_a_new_world_makes_the_agents_of_another_run_exit_and_finishes_its_own(tmp_path):
+    """A world SIGKILLed by hand is not resumed; a new world on the same router and swarm is another run:
+    the old run's agents, which waited for their world, are refused and exit; the new run finishes with
+    its own agents, writes its files, and plots."""
+    ep, swarm, logs = free_tcp_endpoint(), swarm_name(), tmp_path / "logs"
+    router = spawn(python_module("rd2oc_swarm.runtime.router", "--listen", ep), logs / "router.log")
+    procs = [router]
+    try:
+        wait_until(lambda: READY_PREFIX.encode() in (logs / "router.log").read_bytes(), 30, "the router")
+        old = _world(swarm, ep, tmp_path / "old", 100000, logs / "old-world.log")
+        old_agents = [spawn(agent_command(swarm, i, [ep], extra=["--world-timeout", "60"]), logs / f"old-{i}.log")
+                      for i in range(2)]  # fmt: skip
+        procs += [old, *old_agents]
+        with bus.open_session(bus.zenoh_config("client", connect=[ep]), wait_s=5) as session:
+
+            def ticking():
+                with contextlib.suppress(AdminError):
+                    return query_status(session, swarm, timeout=1.0)["tick"] >= 5
+                return False
+
+            wait_until(ticking, 60, "the old run to tick")
+        old.send_signal(signal.SIGKILL)
+        old.wait(timeout=10)
+        new = _world(swarm, ep, tmp_path / "new", 30, logs / "new-world.log")
+        procs.append(new)
+        for a in old_agents:
+            assert a.wait(timeout=60) == 0  # refused by the new world, well before their 60 s
+        for i in range(2):
+            assert "took part in run" in (logs / f"old-{i}.log").read_text()
+        new_agents = [spawn(agent_command(swarm, i, [ep]), logs / f"new-{i}.log") for i in range(2)]
+        procs += new_agents
+        assert new.wait(timeout=120) == 0, (logs / "new-world.log").read_text()
+        for a in new_agents:
+            assert a.wait(timeout=20) == 0
+    finally:
+        stop_processes([p for p in procs if p.poll() is None], timeouts=(3.0, 3.0, 3.0))
+    metrics, arrays = load_run(tmp_path / "new")
+    assert metrics["complete"] and metrics["ticks"] == 31 and sorted(metrics["ids"]) == [0, 1]
+    plot_trajectories(arrays, metrics, tmp_path / "new.png")
+    assert (tmp_path / "new.png").stat().st_size > 0

@@ -8,6 +8,7 @@ the run's journal must read back with the ticks run so far.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
@@ -74,6 +75,25 @@ def test_a_sigkilled_launcher_leaves_no_process_and_a_journal_that_reads_back(la
     assert [t["tick"] for t in journal.ticks] == list(range(len(journal.ticks)))
     assert journal.end is not None and journal.end["reason"].startswith("SIGHUP: its parent")
     assert not journal.end["complete"]
+
+
+@pytest.mark.timeout(180)
+def test_launch_resume_goes_on_with_a_run_whose_launcher_was_sigkilled(launched, tmp_path):
+    sw = launched("--scenario", "sphere", "--agents", "3", "--samples", "60", "--steps", "600", "--no-plot")
+    sw.wait_ready()
+    sw.wait_status(lambda s: s["tick"] >= 20, 30, "twenty ticks")
+    os.kill(sw.proc.pid, signal.SIGKILL)
+    sw.proc.wait(timeout=10)
+    cut = read_journal(sw.run_dir)
+    assert not cut.end["complete"] and cut.ticks[-1]["tick"] < 600
+    again = launched("--resume", str(sw.run_dir))
+    assert again.wait_exit(150) == 0, again.err.text() + again.logs()
+    journal = read_journal(sw.run_dir)  # one journal for both halves, each tick once, one end
+    assert [t["tick"] for t in journal.ticks] == list(range(601)) and not journal.damaged
+    assert journal.end["complete"] and journal.ticks[len(cut.ticks)]["x"] is not None
+    metrics = json.loads((sw.run_dir / "metrics.json").read_text())
+    assert metrics["ticks"] == 601 and metrics["complete"]
+    assert again.out.has(lambda s: s.startswith("run finished: 601 ticks"))
 
 
 @pytest.mark.timeout(120)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 
 import numpy as np
@@ -16,6 +17,7 @@ import pytest
 
 from rd2oc_swarm.runs.records import load_run
 from rd2oc_swarm.runs.runlog import read_journal
+from rd2oc_swarm.runtime.processes import agent_command, spawn, stop_processes
 from rd2oc_swarm.scenario import named_scenario
 from rd2oc_swarm.sim import run
 
@@ -134,3 +136,36 @@ def test_sigkill_and_sigstop_of_agents_then_stop(launched):
     assert not sw.running()
     metrics = json.loads((sw.run_dir / "metrics.json").read_text())
     assert metrics["end_reason"] == "stop" and metrics["misses"] >= 1
+
+
+@pytest.mark.timeout(180)
+def test_an_agent_process_started_again_goes_on_from_its_own_row(launched, tmp_path):
+    """SIGKILL an agent and start a new process under its id (communication range 0, so only the world
+    can give it its past): it begins from its row as the world holds it, so its own consumption at the
+    end is the world's account of it, and what it believes left includes what its first process took."""
+    config = tmp_path / "alone.toml"
+    config.write_text('[manifold]\nkind = "sphere"\n[target]\nkind = "uniform"\nsamples = 60\n[comm]\nrange = 0.0\n')
+    sw = launched("--config", str(config), "--agents", "3", "--steps", "100000", "--no-plot")
+    sw.wait_ready()
+    before = sw.wait_status(lambda s: s["tick"] >= 20, 30, "twenty ticks")
+    os.kill(sw.pids()["agents"]["2"], signal.SIGKILL)
+    gone = sw.wait_status(lambda s: not sw.agent(s, 2)["alive"], 5, "agent 2 dropped")
+    own_before = next(g["own"] for g in gone["ledgers"] if g["id"] == 2)
+    assert own_before > 0 and gone["tick"] > before["tick"] - 1
+    log = tmp_path / "agent-2-again.log"
+    again = spawn(agent_command(sw.swarm, 2, [sw.endpoint]), log)
+    try:
+        back = sw.wait_status(lambda s: sw.agent(s, 2)["alive"], 30, "agent 2 back")
+        sw.wait_status(lambda s: s["tick"] > back["tick"] + 20, 15, "ticks with agent 2 back")
+        stopped = sw.cli("stop", "--wait", "60")
+        assert stopped.returncode == 0, stopped.stderr
+        assert sw.wait_exit(60) == 0, sw.err.text()
+        assert again.wait(timeout=20) == 0
+    finally:
+        stop_processes([again])
+    found = re.search(r"final tick \d+: done \(cpu [\d.]+ s, consumed ([^)]+)\)", log.read_text())
+    assert found, log.read_text()
+    metrics = json.loads((sw.run_dir / "metrics.json").read_text())
+    own = float(found.group(1))
+    assert own > own_before  # its row holds both processes' consumption ...
+    assert metrics["consumed_by_agent"]["2"] == own  # ... as the world holds it, bit for bit

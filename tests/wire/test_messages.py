@@ -380,9 +380,9 @@ KINDS: dict[str, Kind] = {
                     frozenset({"schema", "swarm", "id", "tick", "u"}), frozenset({"known"})),
     "setup": Kind(lambda b: M.decode_setup(b, SWARM, ME), SETUP, M.encode, check_setup,
                   frozenset({"schema", "swarm", "id", "scenario", "n", "samples", "beta0", "alpha", "capacity"})),
-    "setup_request": Kind(lambda b: M.decode_setup_request(b, SWARM), M.encode(M.SetupRequest(swarm=SWARM, id=ME)),
-                          lambda i: M.encode(M.SetupRequest(swarm=SWARM, id=i)),
-                          lambda i: check_admin(M.SetupRequest(swarm=SWARM, id=i)), frozenset({"schema", "swarm", "id"})),
+    "setup_request": Kind(lambda b: M.decode_setup_request(b, SWARM),
+                          M.encode(M.SetupRequest(swarm=SWARM, id=ME, run="0123456789abcdef0123456789abcdef")),
+                          M.encode, check_admin, frozenset({"schema", "swarm", "id"})),
     "status_request": _admin_kind("status_request", M.StatusRequest(swarm=SWARM)),
     "status_reply": _admin_kind("status_reply", STATUS, "tick", "mode", "agents.id", "ledgers.id", "ledgers.own",
                                 nullable=("steps", "run_dir", "agents.x", "ledgers.known")),
@@ -616,7 +616,7 @@ def test_status_reply_round_trips_exactly(reply: M.StatusReply) -> None:
 id_lists = st.lists(agent_ids, max_size=5)
 admin_messages = st.one_of(
     st.builds(M.StatusRequest, swarm=swarms),
-    st.builds(M.SetupRequest, swarm=swarms, id=agent_ids),
+    st.builds(M.SetupRequest, swarm=swarms, id=agent_ids, run=st.sampled_from(["", "0" * 32, "deadbeef"])),
     st.builds(M.AddRequest, swarm=swarms, count=st.integers(1, M.MAX_ADD), at=points),
     st.builds(M.AddReply, swarm=swarms, ids=id_lists),
     st.builds(M.KillRequest, swarm=swarms, ids=st.lists(agent_ids, min_size=1, max_size=5)),
@@ -634,7 +634,7 @@ def test_setup_request_and_admin_messages_round_trip_exactly(msg) -> None:
     out = M.decode(payload, type(msg), msg.swarm, "msg")
     assert out == msg and type(out) is type(msg) and M.encode(out) == payload
     if isinstance(msg, M.SetupRequest):
-        assert M.decode_setup_request(payload, msg.swarm) == msg.id
+        assert M.decode_setup_request(payload, msg.swarm) == msg
 
 
 @PROPS
@@ -894,6 +894,9 @@ def _set(where, value):
 
 
 OUT_OF_RANGE = [
+    ("setup_request", ("run",), "Run-1", r"^setup request: Expected `str` matching regex .* - at `\$\.run`$"),
+    ("setup_request", ("run",), "a" * 33, r"^setup request: Expected `str` matching regex .* - at `\$\.run`$"),
+    ("state", ("kept",), -1, r"^state: Expected `int` >= 0 - at `\$\.kept`$"),
     # state
     ("state", ("tick",), -1, r"^state: Expected `int` >= 0 - at `\$\.tick`$"),
     ("state", ("tick",), M.MAX_TICK + 1, rf"Expected `int` <= {M.MAX_TICK} - at `\$\.tick`"),

@@ -13,6 +13,7 @@ from rd2oc_swarm.scenario import Scenario, named_scenario
 from rd2oc_swarm.wire import messages
 from world.core import NOTHING_HEARD, Control, Inbox, TickResult, WorldCore
 from world.recorder import end_record, header_record, tick_record
+from world.resume import resume_core
 
 SWARM = "unit"
 
@@ -56,6 +57,7 @@ def drive(
     seen: Callable[[int, dict[int, Inbox], dict[int, messages.Control]], None] | None = None,
     restart: Callable[[int], Iterable[int]] | None = None,
     retired: dict[int, list[AgentCore]] | None = None,
+    world_dies: Callable[[int], int | None] | None = None,
 ) -> tuple[WorldCore, list[TickResult], dict[int, AgentCore]]:
     """Run a whole lockstep run in process: world core, one AgentCore per agent.
 
@@ -66,7 +68,11 @@ def drive(
     that reached the world (decoded), before the world steps. ``restart(k)``
     names the agents whose process is replaced by a new one at the start of
     tick ``k`` (from the setup reply, as ``agent.agent`` starts); the old
-    cores are appended to ``retired[i]``.
+    cores are appended to ``retired[i]``. If ``world_dies(k)`` is a number
+    ``m``, the world dies at tick ``k`` once it has sent the first ``m``
+    states (and had their answers; needs ``journal_dir``), and a new core
+    resumes from the journal (:func:`world.resume.resume_core`) and runs
+    tick ``k`` again.
     """
     core = WorldCore(scenario)
     agents = {}
@@ -75,9 +81,11 @@ def drive(
         core.bodies[i].set_up = core.bodies[i].alive = True
     journal = JournalWriter(journal_dir, header_record(core, SWARM, "lockstep")) if journal_dir else None
     results = []
-    for k in range(scenario.steps + 1):
+    died = set()
+    while core.tick <= scenario.steps:
+        k = core.tick
         final = k == scenario.steps
-        for i in restart(k) if restart is not None else ():
+        for i in restart(k) if restart is not None and k not in died else ():
             if retired is not None:
                 retired.setdefault(i, []).append(agents[i])
             core.forget_report(i)
@@ -85,7 +93,8 @@ def drive(
         ids = core.active_ids()
         inboxes = core.open_tick(ids)
         decoded = {}
-        for i in ids:
+        sent = world_dies(k) if world_dies is not None and k not in died else None
+        for i in ids if sent is None else ids[:sent]:
             reply, was_final = agents[i].handle(state_payload(core, i, inboxes[i], final))
             assert reply is not None and was_final == final, agents[i].last_error
             if answer is not None and not answer(k, i):
@@ -93,10 +102,23 @@ def drive(
             decoded[i] = decode_reply(core, i, reply)
         if seen is not None:
             seen(k, inboxes, decoded)
+        if sent is not None:
+            assert journal_dir is not None and journal is not None
+            died.add(k)
+            journal._file.close()  # as a SIGKILL leaves it: the records of the whole ticks
+            journal, past = JournalWriter.resume(journal_dir)
+            core = resume_core(scenario, past)
+            assert core.tick == k
+            for i in agents:
+                if i in core.bodies and not core.bodies[i].killed:
+                    core.bodies[i].set_up = core.bodies[i].alive = True  # they asked again, as the same run
+            continue
         result = core.step(ids, {i: world_control(c) for i, c in decoded.items()}, final=final)
         results.append(result)
         if journal is not None:
             journal.append(tick_record(core, result, [], wall=0.01 * k))
+        if final:
+            break
     if journal is not None:
         journal.append(end_record(core, "steps", True, wall=0.01 * scenario.steps))
         journal.close()
