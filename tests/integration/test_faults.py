@@ -190,6 +190,18 @@ def test_garbage_on_every_key_is_counted_and_moves_nothing(tmp_path):
         assert "rejected a state message" in log and "final tick 400: done" in log
 
 
+def _wait_for_tick(ep: str, swarm: str, tick: int) -> None:
+    """Until the world of ``swarm`` on router ``ep`` reports tick ``tick`` or later (60 s at most)."""
+    with bus.open_session(bus.zenoh_config("client", connect=[ep]), wait_s=5) as session:
+
+        def ticking() -> bool:
+            with contextlib.suppress(AdminError):
+                return query_status(session, swarm, timeout=1.0)["tick"] >= tick
+            return False
+
+        wait_until(ticking, 60, f"the run to reach tick {tick}")
+
+
 @pytest.mark.timeout(120)
 def test_agents_exit_cleanly_when_the_world_is_killed_and_the_cut_run_plots(tmp_path):
     ep, swarm, run_dir = free_tcp_endpoint(), swarm_name(), tmp_path / "run"
@@ -228,15 +240,7 @@ def test_agents_exit_cleanly_when_the_world_is_killed_and_the_cut_run_plots(tmp_
             for i in range(3)
         ]
         procs += [world, *agents]
-        conf = bus.zenoh_config("client", connect=[ep])
-        with bus.open_session(conf, wait_s=5) as session:
-
-            def ticking():
-                with contextlib.suppress(AdminError):
-                    return query_status(session, swarm, timeout=1.0)["tick"] >= 10
-                return False
-
-            wait_until(ticking, 60, "the run to tick")
+        _wait_for_tick(ep, swarm, 10)
         world.send_signal(signal.SIGKILL)
         world.wait(timeout=10)
         t_kill = time.monotonic()
@@ -333,14 +337,7 @@ def test_a_new_world_makes_the_agents_of_another_run_exit_and_finishes_its_own(t
         old_agents = [spawn(agent_command(swarm, i, [ep], extra=["--world-timeout", "60"]), logs / f"old-{i}.log")
                       for i in range(2)]  # fmt: skip
         procs += [old, *old_agents]
-        with bus.open_session(bus.zenoh_config("client", connect=[ep]), wait_s=5) as session:
-
-            def ticking():
-                with contextlib.suppress(AdminError):
-                    return query_status(session, swarm, timeout=1.0)["tick"] >= 5
-                return False
-
-            wait_until(ticking, 60, "the old run to tick")
+        _wait_for_tick(ep, swarm, 5)
         old.send_signal(signal.SIGKILL)
         old.wait(timeout=10)
         new = _world(swarm, ep, tmp_path / "new", 30, logs / "new-world.log")
