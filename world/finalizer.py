@@ -31,6 +31,7 @@ import os
 import signal
 import sys
 import traceback
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -124,6 +125,9 @@ class Finalizer:
     run_dir : Path
     figure : bool
         Also write ``trajectories.png``.
+    close : sequence of int
+        File descriptors the child closes at once (the journal the world
+        writes: the child must not hold the world's lock on it).
 
     Raises
     ------
@@ -131,7 +135,7 @@ class Finalizer:
         If the pipes or the fork fail (the caller then writes the files itself).
     """
 
-    def __init__(self, run_dir: Path, figure: bool) -> None:
+    def __init__(self, run_dir: Path, figure: bool, close: Sequence[int] = ()) -> None:
         req_r, req_w = os.pipe()
         ans_r, ans_w = os.pipe()
         sys.stdout.flush()
@@ -142,6 +146,8 @@ class Finalizer:
             try:
                 os.close(req_w)
                 os.close(ans_r)
+                for fd in close:
+                    os.close(fd)
                 code = _child(Path(run_dir), figure, req_r, ans_w)
             finally:
                 with contextlib.suppress(Exception):
@@ -183,8 +189,15 @@ class Finalizer:
             return answer["metrics"], None
         return None, answer.get("error")
 
-    def close(self) -> None:
-        """Let the child go (it exits on its own if no request was sent) and reap it."""
+    def close(self, kill: bool = False) -> None:
+        """Let the child go (it exits on its own if no request was sent) and reap it.
+
+        ``kill``: end it with SIGKILL first (an aborted run: nothing is left
+        to wait for, and its idle-priority work may not run for a while).
+        """
+        if kill and self._answers is not None:
+            with contextlib.suppress(OSError):
+                os.kill(self.pid, signal.SIGKILL)
         if self._requests is not None:
             with contextlib.suppress(OSError):
                 os.close(self._requests)

@@ -260,14 +260,14 @@ class World(Queries):
             self.log(f"resuming the run in {self.run_dir} at tick {self.core.tick} (run {self.run_id})")
         if self.use_finalizer:
             try:  # forked now, before the session: see world.finalizer
-                self._finalizer = Finalizer(self.run_dir, self.figure)
+                self._finalizer = Finalizer(self.run_dir, self.figure, close=[self.journal.fileno()])
             except OSError as exc:
                 self.log(f"no finalizer process ({exc}): the final files are written here")
         try:
             return self._run(zenoh)
         finally:
             if self._finalizer is not None:
-                self._finalizer.close()
+                self._finalizer.close(kill=self.abort)
                 self._finalizer = None
 
     def _run(self, zenoh: Any) -> int:

@@ -29,6 +29,7 @@ from the journal, so ``rd2oc-swarm plot`` works on a run cut short.
 
 from __future__ import annotations
 
+import fcntl
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,6 +104,7 @@ class JournalWriter:
             self._file = open(self.path, "xb")  # noqa: SIM115 -- closed by close()
         except FileExistsError:
             raise ConfigError(f"{self.path}: exists already; a run folder holds one run") from None
+        _lock(self._file, self.path)
         self.append({"kind": "header", "schema": JOURNAL_SCHEMA, **header})
 
     @classmethod
@@ -127,6 +129,8 @@ class JournalWriter:
             f = open(writer.path, "r+b")  # noqa: SIM115 -- closed by close()
         except OSError as exc:
             raise ConfigError(f"{writer.path}: cannot append: {exc}") from None
+        _lock(f, writer.path)
+        journal, whole = _read(writer.path)  # again, now that no other writer can append
         f.truncate(whole)
         f.seek(whole)
         writer._file = f
@@ -138,6 +142,12 @@ class JournalWriter:
             raise ValueError(f"{self.path}: journal is closed")
         self._file.write(msgpack.packb(record, use_bin_type=True))
         self._file.flush()
+
+    def fileno(self) -> int:
+        """The journal file's descriptor (for a child forked while it is open, to close it)."""
+        if self._file is None:
+            raise ValueError(f"{self.path}: journal is closed")
+        return self._file.fileno()
 
     def close(self) -> None:
         """Flush to disk (fsync) and close; idempotent."""
@@ -230,6 +240,21 @@ class JournalFollower:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _lock(f: BinaryIO, path: Path) -> None:
+    """Hold ``f`` as the journal's only writer (released when it is closed, or its process dies).
+
+    Raises
+    ------
+    ConfigError
+        If another process writes it.
+    """
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise ConfigError(f"{path}: a live world still writes this run; end it first") from None
 
 
 def read_journal(run_dir: str | Path) -> Journal:

@@ -82,8 +82,10 @@ def test_launch_resume_goes_on_with_a_run_whose_launcher_was_sigkilled(launched,
     sw = launched("--scenario", "sphere", "--agents", "3", "--samples", "60", "--steps", "600", "--no-plot")
     sw.wait_ready()
     sw.wait_status(lambda s: s["tick"] >= 20, 30, "twenty ticks")
+    tree = descendants(sw.proc.pid)
     os.kill(sw.proc.pid, signal.SIGKILL)
     sw.proc.wait(timeout=10)
+    wait_until(lambda: not still_running(tree), 10.0, "every process of the run to end")
     cut = read_journal(sw.run_dir)
     assert not cut.end["complete"] and cut.ticks[-1]["tick"] < 600
     again = launched("--resume", str(sw.run_dir))

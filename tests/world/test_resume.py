@@ -57,3 +57,17 @@ def test_a_cut_last_record_is_cut_off_when_the_journal_goes_on(tmp_path):
     writer.close()
     again = read_journal(tmp_path)
     assert not again.damaged and again.end is not None and len(again.ticks) == len(whole.ticks)
+
+
+def test_a_journal_a_live_writer_holds_is_not_resumed(tmp_path):
+    sc = small("sphere", agents=2, samples=30, steps=3)
+    from world.core import WorldCore
+    from world.recorder import header_record
+
+    live = JournalWriter(tmp_path, header_record(WorldCore(sc), "s", "lockstep"))
+    with pytest.raises(ConfigError, match="a live world still writes this run"):
+        JournalWriter.resume(tmp_path)
+    live.close()  # its process ended: the lock goes with it
+    writer, journal = JournalWriter.resume(tmp_path)
+    assert journal.ticks == [] and journal.end is None
+    writer.close()
