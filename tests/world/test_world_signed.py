@@ -12,7 +12,7 @@ from rd2oc_swarm.coverage.delta import Delta, Versions
 from rd2oc_swarm.errors import ProtocolError
 from rd2oc_swarm.runtime.admin import query_status
 from rd2oc_swarm.wire import auth, keys, messages
-from world import world as world_module
+from world import children as children_module
 from world.world import World
 
 from .helpers import small
@@ -139,7 +139,7 @@ def test_spawned_agents_get_their_own_key_file_which_goes_at_the_end(world, monk
         def poll(self):
             return 0
 
-    monkeypatch.setattr(world_module, "spawn", lambda cmd, log: started.append(cmd) or _Proc())
+    monkeypatch.setattr(children_module, "spawn", lambda cmd, log: started.append(cmd) or _Proc())
     world.core.place(5)
     world._spawn_agent(5)
     cmd = started[0]
