@@ -392,10 +392,13 @@ class WorldCore:
     def open_tick(self, ids: list[int]) -> dict[int, Inbox]:
         """What goes with each state of this tick: the inbox (emptied from the body), ``since`` and ``kept``.
 
-        ``since`` is the least of the latest reports of the agents of ``ids``
-        in range of the agent at ``x_k`` (an agent that has not reported holds
-        nothing): those are the agents that will hear its delta.
-        :meth:`step` routes with the same ranges.
+        ``since`` is the least of the reports of the agents of ``ids`` in
+        range of the agent at ``x_k``, those that will hear its delta
+        (:meth:`step` routes with the same ranges): an agent that has not
+        reported holds nothing; one whose latest report is older than the
+        previous tick (it missed that tick) is left out, as its report
+        understates what it holds: counting it would make every delta
+        around it resend what the others hold already.
 
         Parameters
         ----------
@@ -405,11 +408,12 @@ class WorldCore:
         x = np.array([self.bodies[i].x for i in ids]).reshape(len(ids), self.n)
         heard = neighbours(self.manifold, x, self.scenario.comm_range) if ids else np.zeros((0, 0), dtype=bool)
         self._heard = (self.tick, list(ids), heard)
+        k = self.tick
         out = {}
         for r, i in enumerate(ids):
             body = self.bodies[i]
             inbox, body.inbox = body.inbox, NOTHING_HEARD
-            listeners = [ids[j] for j in np.flatnonzero(heard[r]).tolist()]
+            listeners = [ids[j] for j in np.flatnonzero(heard[r]).tolist() if not self.reports.stale(ids[j], k - 1)]
             since = self.reports.least(listeners) if listeners else None
             out[i] = Inbox(inbox.heard, inbox.delta, since, body.kept)
         return out
@@ -482,7 +486,7 @@ class WorldCore:
             ]
             for i, c in zip(mv_ids, relayed):
                 if c is not None and c.held is not None:
-                    self.reports.set(i, c.held)
+                    self.reports.set(i, c.held, k)
             for r, i in enumerate(mv_ids):
                 senders = [s for s in np.flatnonzero(heard[r]).tolist() if relayed[s] is not None]
                 if senders:

@@ -74,7 +74,8 @@ def _replay(core: WorldCore, rec: dict, n_samples: int, last: bool) -> None:
         if c["relay"] and i not in left:
             wires[i] = wire
             if c["held"] is not None:
-                core.reports.set(i, versions_from_wire(WireVersions(ids=c["held"][0], versions=c["held"][1]), "held"))
+                held = versions_from_wire(WireVersions(ids=c["held"][0], versions=c["held"][1]), "held")
+                core.reports.set(i, held, k)
     core.tick = k
     if not last:
         return

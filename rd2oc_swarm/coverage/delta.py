@@ -108,9 +108,11 @@ class ReportTable:
         self._rows: dict[int, int] = {}
         self._table = np.zeros((0, 0), dtype=np.int64)
         self._free: list[int] = []  # rows of dropped reports, for reuse
+        self._when: dict[int, int] = {}  # agent -> the tick of its report
 
-    def set(self, agent: int, held: Versions) -> None:
-        """Agent ``agent``'s report, replacing its previous one."""
+    def set(self, agent: int, held: Versions, tick: int = 0) -> None:
+        """Agent ``agent``'s report (made at ``tick``), replacing its previous one."""
+        self._when[agent] = tick
         at = np.searchsorted(self._cols, held.ids)
         known = at < self._cols.shape[0]
         known[known] = self._cols[at[known]] == held.ids[known]
@@ -130,8 +132,14 @@ class ReportTable:
         self._table[row] = 0
         self._table[row, at] = held.versions
 
+    def stale(self, agent: int, tick: int) -> bool:
+        """``agent`` has a report, made before ``tick``."""
+        when = self._when.get(agent)
+        return when is not None and when < tick
+
     def drop(self, agent: int) -> None:
         """Forget ``agent``'s report: until it reports again it holds nothing."""
+        self._when.pop(agent, None)
         row = self._rows.pop(agent, None)
         if row is not None:
             self._table[row] = 0

@@ -251,3 +251,29 @@ def test_the_mirror_of_an_own_row_is_the_agents_row_whatever_order_the_deltas_ar
         assert body.kept == version
     mirror_own_row(body, me.delta({0: body.kept, 1: 10**6}))
     assert body.kept == version
+
+
+def test_a_report_older_than_the_previous_tick_does_not_lower_since():
+    """An agent that missed the previous tick reported less than it holds now: since leaves it out, or every
+    delta around it would resend what the others hold already (and a slow swarm would slow down further)."""
+    raw = small("paper", agents=5, samples=80, steps=12, seed=4).source
+    sc = parse_scenario(raw)
+    late = {(k, 2) for k in range(4, 9)} | {(k, 4) for k in (6, 7)}
+    ticks = []
+    drive(
+        sc, answer=lambda k, i: (k, i) not in late, seen=lambda k, inboxes, controls: ticks.append((inboxes, controls))
+    )
+    latest: dict[int, tuple[int, Versions]] = {}  # agent -> (tick, report) that reached the world
+    checked_stale = 0
+    for k, (inboxes, controls) in enumerate(ticks):
+        for i, inbox in inboxes.items():
+            fresh = [j for j in inboxes if j != i and (j not in latest or latest[j][0] >= k - 1)]
+            stale = [j for j in inboxes if j != i and j in latest and latest[j][0] < k - 1]
+            checked_stale += bool(stale)
+            if inbox.since is not None and fresh:  # everyone is in range of everyone in this scenario
+                expect = least_versions([latest[j][1] for j in fresh if j in latest] or [Versions.of({})])
+                if all(j in latest for j in fresh):
+                    assert inbox.since.as_dict() == expect.as_dict(), (k, i)
+        for j, c in controls.items():
+            latest[j] = (k, c.held)
+    assert checked_stale > 0

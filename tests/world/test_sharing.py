@@ -5,7 +5,8 @@ world's mirrors (:class:`world.core.Body`, :func:`world.core.mirror_own_row`)
 and its table of reports, with the relay rule of ``world.core`` and
 ``rd2oc_swarm.sim.Radio``: each exchange an agent merges what it was sent,
 may consume, and sends one delta against the least report of the agents in
-range now and its mirror's ``kept``. On top: lost controls (neither the
+range now (leaving out a report older than the previous exchange) and its
+mirror's ``kept``. On top: lost controls (neither the
 world nor a neighbour gets them), lost, late and duplicated deliveries, and
 agents started again from their mirrored row.
 """
@@ -66,14 +67,15 @@ class Swarm:
         near = [sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i}) for i in range(self.n)]
         out, held = [], []
         for i in range(self.n):
-            since = self.reports.least(near[i]) if near[i] else None
+            hear = [j for j in near[i] if not self.reports.stale(j, self.t - 1)]  # as world.core.open_tick
+            since = self.reports.least(hear) if hear else None
             out.append(self.ledgers[i].delta_for(since, self.bodies[i].kept))
             held.append(self.ledgers[i].versions())
         for i in range(self.n):
             if i in lost_controls:
                 continue  # the world never got it
             mirror_own_row(self.bodies[i], out[i])
-            self.reports.set(i, self.ledgers[i].held())
+            self.reports.set(i, self.ledgers[i].held(), self.t)
             for j in near[i]:
                 if (i, j) in lost:
                     continue
