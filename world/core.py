@@ -61,7 +61,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rd2oc_swarm.control.rd2oc import alpha_for, update
-from rd2oc_swarm.coverage.delta import COMPLETE, SINCE, Delta, ReportTable, Versions, frozen
+from rd2oc_swarm.coverage.delta import (
+    COMPLETE,
+    SINCE,
+    Delta,
+    ReportTable,
+    Versions,
+    frozen,
+    join,
+    needed_parts,
+    only_parts,
+)
 from rd2oc_swarm.coverage.progress import coverage_progress
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import Scenario
@@ -72,7 +82,7 @@ from rd2oc_swarm.sim import (
     initial_states,
     neighbours,
 )
-from rd2oc_swarm.wire.deltas import EMPTY_DELTA, WireDelta, join_wire
+from rd2oc_swarm.wire.deltas import EMPTY_DELTA, WireDelta, join_wire, wire_delta
 
 #: Index of the runtime-placement stream in ``default_rng([seed, SPAWN_STREAM, id])``.
 SPAWN_STREAM = 1
@@ -191,6 +201,22 @@ def mirror_own_row(body: Body, delta: Delta) -> None:
         body.stamps[idx[better]] = stamps[better]
     if int(row[SINCE]) <= body.kept:
         body.kept = max(body.kept, int(row[COMPLETE]))
+
+
+def relayed_inbox(senders: list[int], deltas: list[Delta], wires: list[WireDelta], held: Versions | None) -> Inbox:
+    """What a receiver that holds ``held`` (its latest report) hears from ``senders``: their deltas joined.
+
+    As the bytes arrived when the receiver needs every part; otherwise only
+    the parts it needs (:func:`~rd2oc_swarm.coverage.delta.needed_parts`:
+    the same ledger as merging them all), encoded again.
+    """
+    if len(senders) == 1 and held is None:
+        return Inbox(senders, wires[0])
+    joined = join(deltas)
+    keep = needed_parts(joined.parts, held)
+    if keep.all():
+        return Inbox(senders, join_wire(wires))
+    return Inbox(senders, wire_delta(only_parts(joined, keep)))
 
 
 def mirrored_row(body: Body) -> Delta:
@@ -491,7 +517,10 @@ class WorldCore:
                 senders = [s for s in np.flatnonzero(heard[r]).tolist() if relayed[s] is not None]
                 if senders:
                     heard_ids = [mv_ids[s] for s in senders]
-                    self.bodies[i].inbox = Inbox(heard_ids, join_wire([relayed[s].wire for s in senders]))
+                    self.bodies[i].inbox = relayed_inbox(
+                        heard_ids, [relayed[s].delta for s in senders], [relayed[s].wire for s in senders],
+                        self.reports.get(i),
+                    )  # fmt: skip
             ii, jj = np.nonzero(np.triu(heard, k=1))
             id_of = np.array(mv_ids, dtype=np.int64)
             heard_pairs = np.stack([id_of[ii], id_of[jj]], axis=1)

@@ -17,12 +17,13 @@ from __future__ import annotations
 import numpy as np
 
 from rd2oc_swarm.control.rd2oc import update
+from rd2oc_swarm.coverage.delta import Delta
 from rd2oc_swarm.errors import ConfigError, ProtocolError
 from rd2oc_swarm.runs.runlog import Journal, unpack_array
 from rd2oc_swarm.scenario import Scenario
-from rd2oc_swarm.wire.deltas import WireDelta, WireVersions, delta_from_wire, join_wire, versions_from_wire
+from rd2oc_swarm.wire.deltas import WireDelta, WireVersions, delta_from_wire, versions_from_wire
 
-from .core import Inbox, WorldCore, mirror_own_row
+from .core import WorldCore, mirror_own_row, relayed_inbox
 
 
 def resume_core(scenario: Scenario, journal: Journal) -> WorldCore:
@@ -65,14 +66,15 @@ def _replay(core: WorldCore, rec: dict, n_samples: int, last: bool) -> None:
     for i in rec["missed"]:
         core.bodies[int(i)].misses += 1
     left = {int(i) for i in rec["left"]}
-    wires: dict[int, WireDelta] = {}
+    wires: dict[int, tuple[Delta, WireDelta]] = {}
     for c in rec.get("controls", []):
         i = int(c["id"])
         parts, idx, val, stamp = c["delta"]
         wire = WireDelta(parts=parts, idx=idx, val=val, stamp=stamp)
-        mirror_own_row(core.bodies[i], delta_from_wire(wire, n_samples, one_sender=True, name=f"control {i}"))
+        delta = delta_from_wire(wire, n_samples, one_sender=True, name=f"control {i}")
+        mirror_own_row(core.bodies[i], delta)
         if c["relay"] and i not in left:
-            wires[i] = wire
+            wires[i] = (delta, wire)
             if c["held"] is not None:
                 held = versions_from_wire(WireVersions(ids=c["held"][0], versions=c["held"][1]), "held")
                 core.reports.set(i, held, k)
@@ -96,5 +98,7 @@ def _replay(core: WorldCore, rec: dict, n_samples: int, last: bool) -> None:
     for i in (ids[a] for a in moving):
         senders = sorted(s for s in heard.get(i, ()) if s in wires)
         if senders:
-            core.bodies[i].inbox = Inbox(senders, join_wire([wires[s] for s in senders]))
+            core.bodies[i].inbox = relayed_inbox(
+                senders, [wires[s][0] for s in senders], [wires[s][1] for s in senders], core.reports.get(i)
+            )
     core.tick = k + 1

@@ -132,6 +132,14 @@ class ReportTable:
         self._table[row] = 0
         self._table[row, at] = held.versions
 
+    def get(self, agent: int) -> Versions | None:
+        """``agent``'s latest report (None: it has none)."""
+        row = self._rows.get(agent)
+        if row is None:
+            return None
+        keep = np.flatnonzero(self._table[row] > 0)
+        return Versions(frozen(self._cols[keep]), frozen(self._table[row, keep]))
+
     def stale(self, agent: int, tick: int) -> bool:
         """``agent`` has a report, made before ``tick``."""
         when = self._when.get(agent)
@@ -226,6 +234,63 @@ def join(deltas: Sequence[Delta]) -> Delta:
     return Delta(
         *(frozen(np.concatenate([getattr(d, f) for d in deltas])) for f in ("parts", "indices", "values", "stamps"))
     )
+
+
+def needed_parts(parts: np.ndarray, held: Versions | None) -> np.ndarray:
+    """Which parts of an inbox a receiver that holds ``held`` needs, as a mask, shape=[P].
+
+    Merging only those parts gives the same ledger as merging them all (the
+    same entries, stamps and versions): a part is left out when everything it
+    carries is held already (its version is at most the receiver's) or is
+    carried by the part of the same agent with the highest version, ``P``
+    (the lowest ``since`` among equals): when ``max(since, held) >= P.since``
+    and its version is at most ``P.complete``. An entry of such a part with a
+    stamp above what the receiver holds has a stamp above ``P.since``, and
+    ``P``'s sender, holding every version up to ``P.complete``, holds it at
+    that stamp or a later one, so ``P`` carries it or a newer value.
+
+    Parameters
+    ----------
+    parts : ndarray of int64, shape=[P, 5]
+        :attr:`Delta.parts` of an inbox (an agent may have several parts).
+    held : Versions or None
+        What the receiver holds (its report; None: nothing). A report that
+        understates what it holds keeps more parts, never fewer than needed.
+    """
+    n = parts.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    q, version, since, complete = parts[:, AGENT], parts[:, VERSION], parts[:, SINCE], parts[:, COMPLETE]
+    r = np.zeros(n, dtype=np.int64)
+    if held is not None and len(held):
+        at = np.searchsorted(held.ids, q)
+        found = at < held.ids.shape[0]
+        found[found] = held.ids[at[found]] == q[found]
+        r[found] = held.versions[at[found]]
+    useful = (version > r) & ((parts[:, COUNT] > 0) | (complete > since))
+    # by agent; the useful parts first; the highest version; the lowest since: each agent's P comes first
+    order = np.lexsort((since, -version, ~useful, q))
+    first = np.ones(n, dtype=bool)
+    first[1:] = q[order][1:] != q[order][:-1]
+    group = np.cumsum(first) - 1
+    head = order[first]
+    p_since = np.empty(n, dtype=np.int64)
+    p_complete = np.empty(n, dtype=np.int64)
+    p_since[order] = since[head][group]
+    p_complete[order] = complete[head][group]
+    is_head = np.zeros(n, dtype=bool)
+    is_head[head] = True
+    covered = (np.maximum(since, r) >= p_since) & (version <= p_complete)
+    return useful & (is_head | ~covered)
+
+
+def only_parts(delta: Delta, keep: np.ndarray) -> Delta:
+    """The parts of ``delta`` that ``keep`` (a mask, shape=[P]) names, with their entries."""
+    entries = np.repeat(keep, delta.parts[:, COUNT])
+    return Delta(
+        frozen(delta.parts[keep]), frozen(delta.indices[entries]), frozen(delta.values[entries]),
+        frozen(delta.stamps[entries]),
+    )  # fmt: skip
 
 
 def _fail(where: str, text: str) -> LedgerError:

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from rd2oc_swarm import sim
 from rd2oc_swarm.control.rd2oc import update
-from rd2oc_swarm.coverage.delta import AGENT, Delta, Versions, join, least_versions
+from rd2oc_swarm.coverage.delta import AGENT, Delta, Versions, join, least_versions, needed_parts, only_parts
 from rd2oc_swarm.coverage.ledger import Ledger
 from rd2oc_swarm.errors import ConfigError
 from rd2oc_swarm.scenario import parse_scenario
@@ -63,7 +63,7 @@ def test_each_inbox_is_the_senders_deltas_joined_with_the_least_report_of_those_
     sc = parse_scenario(raw)
     ticks = []
     core, results, _ = drive(sc, seen=lambda k, inboxes, controls: ticks.append((inboxes, controls)))
-    checked = alone = 0
+    checked = alone = trimmed = 0
     for k in range(1, len(ticks)):
         inboxes, _ = ticks[k]
         _, sent = ticks[k - 1]
@@ -86,13 +86,17 @@ def test_each_inbox_is_the_senders_deltas_joined_with_the_least_report_of_those_
                 assert inbox.delta == deltas.EMPTY_DELTA
                 continue
             checked += 1
-            for f in ("parts", "idx", "val", "stamp"):  # the bytes as they arrived, joined in sender order
-                assert getattr(inbox.delta, f) == b"".join(getattr(sent[j].wire, f) for j in expect)
-            # what the agent decodes is the join of the senders' deltas
+            # the senders' deltas joined in sender order, less the parts the receiver's report shows it needs not
+            joined = join([sent[j].delta for j in expect])
+            keep = needed_parts(joined.parts, sent[i].held)
+            trimmed += int((~keep).sum())
+            if keep.all():
+                for f in ("parts", "idx", "val", "stamp"):  # then the bytes as they arrived
+                    assert getattr(inbox.delta, f) == b"".join(getattr(sent[j].wire, f) for j in expect)
             st = messages.decode_state(state_payload(core, i, inbox), SWARM, i, core.n, core.samples.shape[0])
-            _same_delta(st.inbox, join([sent[j].delta for j in expect]))
+            _same_delta(st.inbox, only_parts(joined, keep))
             assert same_since(st.since, inbox.since) and st.heard.tolist() == expect and st.kept == inbox.kept
-    assert checked > 0 and alone > 0
+    assert checked > 0 and alone > 0 and trimmed > 0
 
 
 def same_since(a, b):
