@@ -357,3 +357,21 @@ def test_a_new_world_makes_the_agents_of_another_run_exit_and_finishes_its_own(t
     assert metrics["complete"] and metrics["ticks"] == 31 and sorted(metrics["ids"]) == [0, 1]
     plot_trajectories(arrays, metrics, tmp_path / "new.png")
     assert (tmp_path / "new.png").stat().st_size > 0
+
+
+@pytest.mark.timeout(240)
+def test_a_sigkilled_realtime_world_is_resumed_and_the_run_goes_on(launched):
+    """In real time as well: the launcher resumes the world, the agents go on, one journal holds every tick
+    once, and the run completes."""
+    args = ["--scenario", "sphere", "--agents", "4", "--samples", "60", "--steps", "120", "--no-plot", "--realtime"]
+    sw = launched(*args)
+    sw.wait_ready()
+    sw.wait_status(lambda s: s["tick"] >= 30, 30, "thirty ticks")
+    os.kill(sw.status()["world_pid"], signal.SIGKILL)
+    sw.wait_status(lambda s: s["tick"] > 32 and all(a["alive"] for a in s["agents"]), 30, "the run going on")
+    assert sw.wait_exit(120) == 0, sw.err.text() + sw.logs()
+    assert "resuming the run from its journal" in sw.err.text()
+    journal = read_journal(sw.run_dir)
+    assert [r["tick"] for r in journal.ticks] == list(range(121)) and journal.end["complete"]
+    metrics = json.loads((sw.run_dir / "metrics.json").read_text())
+    assert metrics["ticks"] == 121 and metrics["complete"] and metrics["coverage_progress"] > 0
