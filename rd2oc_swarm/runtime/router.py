@@ -7,7 +7,8 @@ line to stdout, flushed::
 
 (the endpoints it actually listens on, space-separated; with port 0 the port
 the system chose). It runs until SIGINT, SIGTERM or its lifeline's signal
-(its parent died), then closes its session and exits 0. It exits 2 on a bad option or configuration file, 1 if it cannot
+(its parent died), then closes its session and exits 0 (after its parent died, within 1 s even if the close
+is not done). It exits 2 on a bad option or configuration file, 1 if it cannot
 listen (e.g. the port is taken), after a message on stderr.
 
 Zenoh's own log (``RUST_LOG=info``) also goes to stdout: a reader of the
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -38,6 +40,8 @@ from .processes import LIFELINE_SIGNAL, die_with_parent
 
 #: Start of the line printed once the router listens.
 READY_PREFIX = "router ready on "
+#: Seconds a router whose parent died gives its session to close before it exits regardless.
+LIFELINE_CLOSE_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -92,6 +96,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def on_signal(signum: int, frame: object) -> None:
         stop.set()
+        if signum == LIFELINE_SIGNAL:
+            # its parent died: nobody is left to serve, and closing a router session whose clients are
+            # going too can take seconds; give the close a moment, then go regardless
+            timer = threading.Timer(LIFELINE_CLOSE_S, os._exit, (0,))
+            timer.daemon = True
+            timer.start()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, LIFELINE_SIGNAL)}
     try:
