@@ -147,22 +147,17 @@ def _resumed(args: argparse.Namespace) -> Any:
     ConfigError
     """
     from .errors import ConfigError
-    from .runs.runlog import read_journal
+    from .runs.runlog import check_resumable, last_team, read_journal
     from .scenario import parse_scenario
 
     if args.out is not None:
         raise ConfigError("--resume DIR goes on in DIR: leave --out out")
     journal = read_journal(args.resume)
-    if journal.end is not None and journal.end.get("complete"):
-        raise ConfigError(f"--resume: the run in {args.resume} completed; nothing to resume")
-    if journal.ticks and journal.ticks[-1]["u"] is None:
-        raise ConfigError(f"--resume: the run in {args.resume} ended with a final tick; nothing to resume")
+    check_resumable(journal, f"--resume {args.resume}")
     header = journal.header
     args.swarm, args.mode = header["swarm"], header["mode"]
-    if args.ids is None and journal.ticks:
-        last = journal.ticks[-1]
-        killed = {ev["id"] for rec in journal.ticks for ev in rec["events"] if ev["event"] == "kill"}
-        args.ids = sorted(set(last["ids"]) - set(last["left"]) - killed) or None
+    if args.ids is None:
+        args.ids = last_team(journal) or None
     return parse_scenario(header["scenario"], origin=f"{args.resume}: journal header")
 
 

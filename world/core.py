@@ -434,12 +434,12 @@ class WorldCore:
         x = np.array([self.bodies[i].x for i in ids]).reshape(len(ids), self.n)
         heard = neighbours(self.manifold, x, self.scenario.comm_range) if ids else np.zeros((0, 0), dtype=bool)
         self._heard = (self.tick, list(ids), heard)
-        k = self.tick
+        counted = np.array([not self.reports.stale(i, self.tick - 1) for i in ids], dtype=bool)
         out = {}
         for r, i in enumerate(ids):
             body = self.bodies[i]
             inbox, body.inbox = body.inbox, NOTHING_HEARD
-            listeners = [ids[j] for j in np.flatnonzero(heard[r]).tolist() if not self.reports.stale(ids[j], k - 1)]
+            listeners = [ids[j] for j in np.flatnonzero(heard[r] & counted).tolist()]
             since = self.reports.least(listeners) if listeners else None
             out[i] = Inbox(inbox.heard, inbox.delta, since, body.kept)
         return out

@@ -19,7 +19,7 @@ import numpy as np
 from rd2oc_swarm.control.rd2oc import update
 from rd2oc_swarm.coverage.delta import Delta
 from rd2oc_swarm.errors import ConfigError, ProtocolError
-from rd2oc_swarm.runs.runlog import Journal, unpack_array
+from rd2oc_swarm.runs.runlog import Journal, check_resumable, unpack_array
 from rd2oc_swarm.scenario import Scenario
 from rd2oc_swarm.wire.deltas import WireDelta, WireVersions, delta_from_wire, versions_from_wire
 
@@ -35,8 +35,7 @@ def resume_core(scenario: Scenario, journal: Journal) -> WorldCore:
         If the run completed, its last tick was final, or a record does not
         read.
     """
-    if journal.end is not None and journal.end.get("complete"):
-        raise ConfigError("the run completed (its journal has an end record): nothing to resume")
+    check_resumable(journal, "journal")
     core = WorldCore(scenario)  # no tick yet: the run resumes at tick 0
     n_samples = int(core.samples.shape[0])
     last = journal.ticks[-1] if journal.ticks else None
@@ -81,8 +80,6 @@ def _replay(core: WorldCore, rec: dict, n_samples: int, last: bool) -> None:
     core.tick = k
     if not last:
         return
-    if rec["u"] is None:
-        raise ConfigError("its last tick was final: the run is over")
     u = unpack_array(rec["u"], "u").reshape(len(ids), core.n)
     moving = [a for a, i in enumerate(ids) if i not in left]
     if moving:

@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from rd2oc_swarm.errors import ConfigError, ProtocolError, Rd2ocError
-from rd2oc_swarm.runs.runlog import Journal, JournalWriter, finalize
+from rd2oc_swarm.runs.runlog import Journal, JournalWriter, finalize, last_team
 from rd2oc_swarm.runtime.events import EventQueue
 from rd2oc_swarm.runtime.processes import (
     quiet_gc,
@@ -489,9 +489,7 @@ class World(Queries, Children):
         """Wait for the scenario's agents before tick 0 (resumed: those of the last tick); False if none came."""
         team = set(range(self.scenario.agents))
         if self.resumed is not None and self.resumed[1].ticks:
-            last = self.resumed[1].ticks[-1]
-            team = {int(i) for i in last["ids"]} - {int(i) for i in last["left"]}
-            team = {i for i in team if not self.core.bodies[i].killed}
+            team = set(last_team(self.resumed[1]))
         deadline = time.monotonic() + self.start_timeout
         while time.monotonic() < deadline and not self.abort and self.stop_requested is None:
             self.pump(0.05)

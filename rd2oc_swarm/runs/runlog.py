@@ -122,7 +122,7 @@ class JournalWriter:
             cannot be opened for writing.
         """
         journal, whole = _read(Path(run_dir) / JOURNAL)
-        if journal.end is not None and journal.end.get("complete"):
+        if _completed(journal):
             raise ConfigError(f"{run_dir}: the run completed; nothing to resume")
         writer = cls(run_dir, None)
         try:
@@ -255,6 +255,33 @@ def _lock(f: BinaryIO, path: Path) -> None:
     except BlockingIOError:
         f.close()
         raise ConfigError(f"{path}: a live world still writes this run; end it first") from None
+
+
+def check_resumable(journal: Journal, where: str) -> None:
+    """Refuse a run a world cannot go on with: it completed, or its last tick was final.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``where`` (the run folder) and the reason.
+    """
+    if _completed(journal):
+        raise ConfigError(f"{where}: the run completed (its journal has an end record); nothing to resume")
+    if journal.ticks and journal.ticks[-1].get("u") is None:
+        raise ConfigError(f"{where}: the run ended with a final tick; nothing to resume")
+
+
+def _completed(journal: Journal) -> bool:
+    return journal.end is not None and bool(journal.end.get("complete"))
+
+
+def last_team(journal: Journal) -> list[int]:
+    """The agents taking part at the journal's last tick: present, not left during it, never killed."""
+    if not journal.ticks:
+        return []
+    last = journal.ticks[-1]
+    killed = {ev["id"] for rec in journal.ticks for ev in rec["events"] if ev["event"] == "kill"}
+    return sorted(set(last["ids"]) - set(last["left"]) - killed)
 
 
 def read_journal(run_dir: str | Path) -> Journal:

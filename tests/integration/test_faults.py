@@ -190,6 +190,13 @@ def test_garbage_on_every_key_is_counted_and_moves_nothing(tmp_path):
         assert "rejected a state message" in log and "final tick 400: done" in log
 
 
+def _world(swarm: str, ep: str, out: Path, steps: int, log: Path, agents: int = 2) -> subprocess.Popen:
+    """A world process by hand: ``agents`` agents of ``sphere`` with 60 samples, on router ``ep``."""
+    cmd = ["world", "--swarm", swarm, "--connect", ep, "--out", str(out), "--scenario", "sphere", "--agents",
+           str(agents), "--samples", "60", "--steps", str(steps), "--no-plot"]  # fmt: skip
+    return spawn(python_module(*cmd), log)
+
+
 def _wait_for_tick(ep: str, swarm: str, tick: int) -> None:
     """Until the world of ``swarm`` on router ``ep`` reports tick ``tick`` or later (60 s at most)."""
     with bus.open_session(bus.zenoh_config("client", connect=[ep]), wait_s=5) as session:
@@ -214,27 +221,7 @@ def test_agents_exit_cleanly_when_the_world_is_killed_and_the_cut_run_plots(tmp_
             30,
             "the router",
         )
-        world = spawn(
-            python_module(
-                "world",
-                "--swarm",
-                swarm,
-                "--connect",
-                ep,
-                "--out",
-                str(run_dir),
-                "--scenario",
-                "sphere",
-                "--agents",
-                "3",
-                "--samples",
-                "60",
-                "--steps",
-                "100000",
-                "--no-plot",
-            ),
-            logs / "world.log",
-        )
+        world = _world(swarm, ep, run_dir, 100000, logs / "world.log", agents=3)
         agents = [
             spawn(agent_command(swarm, i, [ep], extra=["--world-timeout", "2"]), logs / f"agent-{i}.log")
             for i in range(3)
@@ -315,12 +302,6 @@ def test_a_sigkilled_world_is_resumed_and_the_run_is_still_the_simulation(launch
     assert per_tick.max() <= 1e-9, f"worst tick {int(per_tick.argmax())}: {per_tick.max():.3g}"
     np.testing.assert_allclose(arrays["coverage"], ref.coverage, rtol=0, atol=1e-12)
     assert metrics["complete"] and metrics["ticks"] == 401
-
-
-def _world(swarm: str, ep: str, out: Path, steps: int, log: Path) -> subprocess.Popen:
-    cmd = ["world", "--swarm", swarm, "--connect", ep, "--out", str(out), "--scenario", "sphere", "--agents", "2",
-           "--samples", "60", "--steps", str(steps), "--no-plot"]  # fmt: skip
-    return spawn(python_module(*cmd), log)
 
 
 @pytest.mark.timeout(240)
