@@ -212,11 +212,10 @@ def relayed_inbox(senders: list[int], deltas: list[Delta], wires: list[WireDelta
     """
     if len(senders) == 1 and held is None:
         return Inbox(senders, wires[0])
-    joined = join(deltas)
-    keep = needed_parts(joined.parts, held)
+    keep = needed_parts(np.concatenate([d.parts for d in deltas]), held)
     if keep.all():
         return Inbox(senders, join_wire(wires))
-    return Inbox(senders, wire_delta(only_parts(joined, keep)))
+    return Inbox(senders, wire_delta(only_parts(join(deltas), keep)))
 
 
 def mirrored_row(body: Body) -> Delta:

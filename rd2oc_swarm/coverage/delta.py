@@ -268,6 +268,9 @@ def needed_parts(parts: np.ndarray, held: Versions | None) -> np.ndarray:
         found[found] = held.ids[at[found]] == q[found]
         r[found] = held.versions[at[found]]
     useful = (version > r) & ((parts[:, COUNT] > 0) | (complete > since))
+    sorted_q = np.sort(q)
+    if not (sorted_q[1:] == sorted_q[:-1]).any():  # one part per agent (no relayed copies): nothing carries another
+        return useful
     # by agent; the useful parts first; the highest version; the lowest since: each agent's P comes first
     order = np.lexsort((since, -version, ~useful, q))
     first = np.ones(n, dtype=bool)
